@@ -1,0 +1,1 @@
+//! Generated gRPC types of `freepush.v1`.

@@ -1,0 +1,117 @@
+//! From what a robot stack measures (robot and object poses, velocities) to
+//! the model state: the contact coordinates `φ, d`, their rates, and how far
+//! the measured poses are from the contact the model assumes.
+
+use crate::dynamics::Model;
+use crate::state::State;
+
+/// One measurement of the robot and the object in the world frame.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Observation {
+    /// Seconds, on the client's clock (only differences are used).
+    pub time: f64,
+    /// Robot pose `[x, y, θ]`.
+    pub robot: [f64; 3],
+    /// Robot forward speed and turn rate.
+    pub v: f64,
+    pub omega: f64,
+    /// Object pose `[x, y, θ]`.
+    pub object: [f64; 3],
+    /// Object twist `[ẋ, ẏ, θ̇]` in the world frame, when measured.
+    pub object_twist: Option<[f64; 3]>,
+}
+
+/// The model state derived from an observation.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ContactEstimate {
+    pub state: State,
+    /// How far the robot centre is behind the position contact requires,
+    /// along the face normal, m: positive when separated, negative when
+    /// the measured poses overlap.
+    pub separation: f64,
+    /// Whether `φ̇, ḋ` came from a measured twist, a finite difference of two
+    /// observations, or were set to zero (first observation, no twist).
+    pub rates: RateSource,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum RateSource {
+    Twist,
+    FiniteDifference,
+    Zero,
+}
+
+/// Wraps an angle to `(-π, π]`.
+pub fn wrap_angle(a: f64) -> f64 {
+    let w = a.rem_euclid(std::f64::consts::TAU);
+    if w > std::f64::consts::PI {
+        w - std::f64::consts::TAU
+    } else {
+        w
+    }
+}
+
+impl Model {
+    /// Contact coordinates `(φ, d, separation)` from the two poses.
+    pub fn contact_coordinates(&self, robot: [f64; 3], object: [f64; 3]) -> (f64, f64, f64) {
+        let phi = wrap_angle(object[2] - robot[2]);
+        let (sin_o, cos_o) = object[2].sin_cos();
+        let e = [robot[0] - object[0], robot[1] - object[1]];
+        // Robot centre in the object frame; in contact it is (-s, d).
+        let ex = cos_o * e[0] + sin_o * e[1];
+        let ey = -sin_o * e[0] + cos_o * e[1];
+        (phi, ey, -self.s - ex)
+    }
+
+    /// The state for `obs`; `previous` (the last observation and its
+    /// estimate) gives the rates by finite difference when no twist is
+    /// measured.
+    pub fn estimate(
+        &self,
+        obs: &Observation,
+        previous: Option<(&Observation, &ContactEstimate)>,
+    ) -> ContactEstimate {
+        let (phi, d, separation) = self.contact_coordinates(obs.robot, obs.object);
+        let (phi_dot, d_dot, rates) = if let Some(tw) = obs.object_twist {
+            let (sin_o, cos_o) = obs.object[2].sin_cos();
+            let psi_dot = tw[2];
+            let e = [obs.robot[0] - obs.object[0], obs.robot[1] - obs.object[1]];
+            let ed = [
+                obs.v * obs.robot[2].cos() - tw[0],
+                obs.v * obs.robot[2].sin() - tw[1],
+            ];
+            // d = t·e with t = [-sin ψ, cos ψ], n = [cos ψ, sin ψ]; ṫ = -ψ̇ n.
+            let n_e = cos_o * e[0] + sin_o * e[1];
+            let t_ed = -sin_o * ed[0] + cos_o * ed[1];
+            (
+                psi_dot - obs.omega,
+                -psi_dot * n_e + t_ed,
+                RateSource::Twist,
+            )
+        } else if let Some((prev, est)) = previous.filter(|(p, _)| obs.time > p.time) {
+            let dt = obs.time - prev.time;
+            (
+                wrap_angle(phi - est.state[5]) / dt,
+                (d - est.state[6]) / dt,
+                RateSource::FiniteDifference,
+            )
+        } else {
+            (0.0, 0.0, RateSource::Zero)
+        };
+        ContactEstimate {
+            state: [
+                obs.robot[0],
+                obs.robot[1],
+                obs.robot[2],
+                obs.v,
+                obs.omega,
+                phi,
+                d,
+                phi_dot,
+                d_dot,
+            ],
+            separation,
+            rates,
+        }
+    }
+}

@@ -1,0 +1,28 @@
+//! The free-pushing contact model of Tang, Wisse & Pan (RA-L 2024) as
+//! specified in MODEL.md: robot and object parameters, the dynamics in
+//! generalized coordinates, the independent DAE form used to check them,
+//! integrators, exact derivatives, and conversion from measured poses.
+//!
+//! This crate knows nothing of any solver or transport; it is shared by the
+//! server (OCP, plant simulator) and the client (embedded plant).
+
+pub mod contact;
+pub mod dae;
+pub mod dynamics;
+pub mod integrate;
+pub mod params;
+pub mod sens;
+pub mod state;
+
+pub use contact::{ContactEstimate, Observation};
+pub use dynamics::{Model, Pose};
+pub use params::{FrictionModel, ObjectParams, ParamError, RobotParams};
+pub use state::{Control, State, NU, NX};
+
+/// The scalar types the model is written over: `f64` for values and
+/// `num-dual` numbers for exact derivatives.
+pub trait Scalar: num_dual::DualNum<Primitive = f64> + Copy {}
+impl<T: num_dual::DualNum<Primitive = f64> + Copy> Scalar for T {}
+
+#[cfg(test)]
+mod tests;

@@ -1,0 +1,160 @@
+//! Exact derivatives of the discretised dynamics, the push force and the
+//! object pose, by forward-mode dual numbers over the generic model code.
+//!
+//! The dynamics do not depend on the robot position `(x_r, y_r)` (only the
+//! position integrates), so every derivative is taken with respect to the
+//! nine *reduced* inputs `z = [θ_r, v_r, ω_r, φ, d, φ̇, ḋ, a_r, ξ_r]`; the
+//! `(x_r, y_r)` columns of the step Jacobian are unit columns and their
+//! second derivatives vanish. This keeps the second-order duals at 9×9.
+
+use nalgebra::Const;
+use num_dual::{Derivative, Dual2SVec64, DualSVec64};
+
+use crate::Scalar;
+
+use crate::dynamics::Model;
+use crate::state::{Control, State, NU, NX};
+
+/// Number of reduced inputs.
+pub const NZ: usize = 9;
+/// Where each reduced input sits in the stacked vector `[x (9), u (2)]`.
+pub const REDUCED: [usize; NZ] = [2, 3, 4, 5, 6, 7, 8, 9, 10];
+
+/// Seeds duals: reduced inputs get unit derivatives, `x_r, y_r` none.
+fn seed<D: Scalar>(x: &State, u: &Control, unit: impl Fn(f64, usize) -> D) -> ([D; NX], [D; NU]) {
+    let xd = std::array::from_fn(|i| {
+        if i < 2 {
+            D::from(x[i])
+        } else {
+            unit(x[i], i - 2)
+        }
+    });
+    let ud = std::array::from_fn(|i| unit(u[i], 7 + i));
+    (xd, ud)
+}
+
+fn first(re: f64, i: usize) -> DualSVec64<NZ> {
+    DualSVec64::new(
+        re,
+        Derivative::derivative_generic(Const::<NZ>, Const::<1>, i),
+    )
+}
+
+fn second(re: f64, i: usize) -> Dual2SVec64<NZ> {
+    Dual2SVec64::from_re(re).derivative(i)
+}
+
+fn gradient_of(d: &DualSVec64<NZ>) -> [f64; NZ] {
+    let mut g = [0.0; NZ];
+    if let Some(v) = d.eps.0.as_ref() {
+        g.copy_from_slice(v.as_slice());
+    }
+    g
+}
+
+fn hessian_of(d: &Dual2SVec64<NZ>) -> [[f64; NZ]; NZ] {
+    let mut h = [[0.0; NZ]; NZ];
+    if let Some(m) = d.v2.0.as_ref() {
+        for (r, row) in h.iter_mut().enumerate() {
+            for (c, e) in row.iter_mut().enumerate() {
+                *e = m[(r, c)];
+            }
+        }
+    }
+    h
+}
+
+/// One RK4 interval `F(x, u)` and its Jacobian with respect to `[x, u]`.
+#[derive(Debug, Clone, Copy)]
+pub struct StepJacobian {
+    pub value: State,
+    /// `jac[i][j] = ∂F_i/∂[x, u]_j`.
+    pub jac: [[f64; NX + NU]; NX],
+}
+
+impl Model {
+    /// `F(x, u)` of [`Model::rk4`] with its exact Jacobian.
+    pub fn step_jacobian(&self, x: &State, u: &Control, dt: f64, substeps: usize) -> StepJacobian {
+        let (xd, ud) = seed(x, u, first);
+        let out = self.rk4(&xd, &ud, dt, substeps);
+        let mut jac = [[0.0; NX + NU]; NX];
+        for (i, row) in jac.iter_mut().enumerate() {
+            let g = gradient_of(&out[i]);
+            for (k, &col) in REDUCED.iter().enumerate() {
+                row[col] = g[k];
+            }
+        }
+        jac[0][0] = 1.0;
+        jac[1][1] = 1.0;
+        StepJacobian {
+            value: std::array::from_fn(|i| out[i].re),
+            jac,
+        }
+    }
+
+    /// Hessian of `λᵀ F(x, u)` with respect to the reduced inputs.
+    pub fn step_hessian(
+        &self,
+        x: &State,
+        u: &Control,
+        dt: f64,
+        substeps: usize,
+        lambda: &[f64; NX],
+    ) -> [[f64; NZ]; NZ] {
+        let (xd, ud) = seed(x, u, second);
+        let out = self.rk4(&xd, &ud, dt, substeps);
+        let mut sum = Dual2SVec64::<NZ>::from_re(0.0);
+        for (o, &l) in out.iter().zip(lambda) {
+            if l != 0.0 {
+                sum += *o * l;
+            }
+        }
+        hessian_of(&sum)
+    }
+
+    /// Push force with its gradient with respect to the reduced inputs.
+    pub fn push_force_gradient(&self, x: &State, u: &Control) -> (f64, [f64; NZ]) {
+        let (xd, ud) = seed(x, u, first);
+        let f = self.push_force(&xd, &ud);
+        (f.re, gradient_of(&f))
+    }
+
+    /// Hessian of the push force with respect to the reduced inputs.
+    pub fn push_force_hessian(&self, x: &State, u: &Control) -> [[f64; NZ]; NZ] {
+        let (xd, ud) = seed(x, u, second);
+        hessian_of(&self.push_force(&xd, &ud))
+    }
+}
+
+/// Inputs of the object pose: `[x_r, y_r, θ_r, φ, d]` as state indices.
+pub const POSE_INPUTS: [usize; 5] = [0, 1, 2, 5, 6];
+
+/// Value, gradient and Hessian of a scalar function of the object pose,
+/// with respect to [`POSE_INPUTS`].
+pub fn pose_function_derivatives(
+    model: &Model,
+    x: &State,
+    g: impl Fn([Dual2SVec64<5>; 3]) -> Dual2SVec64<5>,
+) -> (f64, [f64; 5], [[f64; 5]; 5]) {
+    let mut xd = [Dual2SVec64::<5>::from_re(0.0); NX];
+    for (i, xi) in x.iter().enumerate() {
+        xd[i] = Dual2SVec64::from_re(*xi);
+    }
+    for (k, &i) in POSE_INPUTS.iter().enumerate() {
+        xd[i] = Dual2SVec64::from_re(x[i]).derivative(k);
+    }
+    let r = g(model.object_pose(&xd));
+    let mut grad = [0.0; 5];
+    if let Some(v) = r.v1.0.as_ref() {
+        grad.copy_from_slice(v.as_slice());
+    }
+    let mut hess = [[0.0; 5]; 5];
+    if let Some(m) = r.v2.0.as_ref() {
+        for (a, row) in hess.iter_mut().enumerate() {
+            for (b, e) in row.iter_mut().enumerate() {
+                *e = m[(a, b)];
+            }
+        }
+    }
+    (r.re, grad, hess)
+}

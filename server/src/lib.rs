@@ -1,0 +1,1 @@
+//! freepush server library.
