@@ -6,6 +6,7 @@
 //! This crate knows nothing of any solver or transport; it is shared by the
 //! server (OCP, plant simulator) and the client (embedded plant).
 
+pub mod adjoint;
 pub mod contact;
 pub mod dae;
 pub mod dynamics;

@@ -92,8 +92,31 @@ impl Model {
         }
     }
 
-    /// Hessian of `λᵀ F(x, u)` with respect to the reduced inputs.
+    /// Hessian of `λᵀ F(x, u)` with respect to the reduced inputs, by
+    /// forward-over-reverse: the hand-written adjoint of the step
+    /// ([`Model::rk4_vjp`]) evaluated with first-order duals.
     pub fn step_hessian(
+        &self,
+        x: &State,
+        u: &Control,
+        dt: f64,
+        substeps: usize,
+        lambda: &[f64; NX],
+    ) -> [[f64; NZ]; NZ] {
+        let (xd, ud) = seed(x, u, first);
+        let l = lambda.map(DualSVec64::<NZ>::from_re);
+        let (xb, ub) = self.rk4_vjp(&xd, &ud, dt, substeps, &l);
+        let mut h = [[0.0; NZ]; NZ];
+        for (a, row) in h.iter_mut().enumerate() {
+            let g = if a < 7 { &xb[a + 2] } else { &ub[a - 7] };
+            *row = gradient_of(g);
+        }
+        h
+    }
+
+    /// The same Hessian by second-order duals through the step: simpler,
+    /// several times slower; the reference the fast path is tested against.
+    pub fn step_hessian_reference(
         &self,
         x: &State,
         u: &Control,

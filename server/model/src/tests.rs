@@ -178,6 +178,63 @@ fn step_hessian_matches_finite_differences_of_the_jacobian() {
 }
 
 #[test]
+fn adjoint_products_match_the_forward_jacobian() {
+    let mut rng = SmallRng::seed_from_u64(37);
+    for model in models() {
+        for substeps in [1, 3] {
+            for _ in 0..30 {
+                let (x, u) = random_state(&mut rng);
+                let lambda: [f64; NX] = std::array::from_fn(|_| rng.random_range(-1.0..1.0));
+                let jac = model.step_jacobian(&x, &u, 0.1, substeps).jac;
+                let (xb, ub) = model.rk4_vjp(&x, &u, 0.1, substeps, &lambda);
+                for c in 0..NX + NU {
+                    let expect: f64 = (0..NX).map(|i| lambda[i] * jac[i][c]).sum();
+                    let got = if c < NX { xb[c] } else { ub[c - NX] };
+                    assert_close(&format!("(λᵀ∂F)[{c}]"), expect, got, 1e-12);
+                }
+                let (f, fx, fu) = model.derivative_vjp(&x, &u, &lambda);
+                assert_eq!(f, model.f(&x, &u));
+                let fd_x: Vec<f64> = (0..NX + NU)
+                    .map(|c| {
+                        let z = stacked(&x, &u);
+                        let g = central(&z, c, 1e-6, |z| {
+                            let (x, u) = split(z);
+                            let f = model.f(&x, &u);
+                            [(0..NX).map(|i| lambda[i] * f[i]).sum::<f64>()]
+                        });
+                        g[0]
+                    })
+                    .collect();
+                for c in 0..NX + NU {
+                    let got = if c < NX { fx[c] } else { fu[c - NX] };
+                    assert_close(&format!("(μᵀ∂f)[{c}]"), got, fd_x[c], 1e-6);
+                }
+            }
+        }
+    }
+}
+
+#[test]
+fn fast_step_hessian_equals_the_second_order_dual_reference() {
+    let mut rng = SmallRng::seed_from_u64(41);
+    for model in models() {
+        for substeps in [1, 2] {
+            for _ in 0..30 {
+                let (x, u) = random_state(&mut rng);
+                let lambda: [f64; NX] = std::array::from_fn(|_| rng.random_range(-1.0..1.0));
+                let fast = model.step_hessian(&x, &u, 0.1, substeps, &lambda);
+                let reference = model.step_hessian_reference(&x, &u, 0.1, substeps, &lambda);
+                for a in 0..NZ {
+                    for b in 0..NZ {
+                        assert_close("H", reference[a][b], fast[a][b], 1e-11);
+                    }
+                }
+            }
+        }
+    }
+}
+
+#[test]
 fn push_force_derivatives_match_finite_differences() {
     let mut rng = SmallRng::seed_from_u64(17);
     for model in models() {

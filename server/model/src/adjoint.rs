@@ -1,0 +1,252 @@
+//! Hand-written reverse mode (vector–Jacobian products) of the dynamics and
+//! of the RK4 step. Evaluated with forward-mode duals, the gradient of
+//! `λᵀ F` gives the Hessian of `λᵀ F` (forward-over-reverse) about eight
+//! times cheaper than propagating second-order duals through the step,
+//! which is what makes the exact-Hessian OCP fast. The tests check it
+//! against the second-order dual Hessian and finite differences.
+
+use crate::dynamics::Model;
+use crate::params::FrictionModel;
+use crate::state::{NU, NX};
+use crate::Scalar;
+
+impl Model {
+    /// `f(x, u)` and the products `μᵀ ∂f/∂x`, `μᵀ ∂f/∂u`.
+    #[allow(clippy::type_complexity)]
+    pub fn derivative_vjp<T: Scalar>(
+        &self,
+        x: &[T; NX],
+        u: &[T; NU],
+        mu: &[T; NX],
+    ) -> ([T; NX], [T; NX], [T; NU]) {
+        let z = T::zero();
+        let (th, v, w, phi, d, phid, dd) = (x[2], x[3], x[4], x[5], x[6], x[7], x[8]);
+        let (a, xi) = (u[0], u[1]);
+        let m = self.object.mass;
+        let inertia = self.object.inertia();
+        let s = self.s;
+        let c_fric = self.object.mu * m * crate::params::GRAVITY / 4.0;
+        let hw = self.object.depth / 2.0;
+        let hl = self.object.width / 2.0;
+        let steep = self.object.friction_steepness;
+
+        // ---- forward ----
+        let (st, ct) = th.sin_cos();
+        let (sp, cp) = (th + phi).sin_cos();
+        let pd = w + phid;
+        let rc0 = cp * s + sp * d;
+        let rc1 = sp * s - cp * d;
+        let (src0, src1) = (-rc1, rc0);
+        let vo0 = v * ct + pd * src0 + sp * dd;
+        let vo1 = v * st + pd * src1 - cp * dd;
+        let vw = v * w;
+        let pw2 = pd * pd;
+        let tpd = pd * dd * 2.0;
+        let b0 = a * ct - vw * st + xi * src0 - pw2 * rc0 + tpd * cp;
+        let b1 = a * st + vw * ct + xi * src1 - pw2 * rc1 + tpd * sp;
+        // Corners: offsets, velocities, forces.
+        const SIGNS: [(f64, f64); 4] = [(1.0, 1.0), (1.0, -1.0), (-1.0, 1.0), (-1.0, -1.0)];
+        let mut corner = [[z; 8]; 4]; // cx, cy, vx, vy, fx, fy, tanh x, tanh y
+        let (mut w0, mut w1, mut w2) = (z, z, z);
+        for (c, &(sx, sy)) in corner.iter_mut().zip(SIGNS.iter()) {
+            let (hx, hy) = (sx * hw, sy * hl);
+            let cx = cp * hx - sp * hy;
+            let cy = sp * hx + cp * hy;
+            let vx = vo0 - pd * cy;
+            let vy = vo1 + pd * cx;
+            let (tx, ty) = ((vx * (steep / 2.0)).tanh(), (vy * (steep / 2.0)).tanh());
+            let (fx, fy) = match self.object.friction_model {
+                FrictionModel::Tanh => (tx * (-c_fric), ty * (-c_fric)),
+                FrictionModel::Isotropic => {
+                    let eps = 1.0 / steep;
+                    let inv = (vx * vx + vy * vy + eps * eps).sqrt().recip() * (-c_fric);
+                    (vx * inv, vy * inv)
+                }
+            };
+            w0 += fx;
+            w1 += fy;
+            w2 += cx * fy - cy * fx;
+            *c = [cx, cy, vx, vy, fx, fy, tx, ty];
+        }
+        let g0 = w0 - b0 * m;
+        let g1 = w1 - b1 * m;
+        let g2 = w2 - xi * inertia;
+        let r1 = src0 * g0 + src1 * g1 + g2;
+        let r2 = sp * g0 - cp * g1;
+        let d2 = d * d;
+        let det = d2 * (m * m) + m * inertia;
+        let idet = det.recip();
+        let a11 = (d2 + s * s) * m + inertia;
+        let qa = (r1 * m + r2 * (m * s)) * idet;
+        let qb = (r1 * (m * s) + r2 * a11) * idet;
+        let f = [v * ct, v * st, w, a, xi, phid, dd, qa, qb];
+
+        // ---- reverse ----
+        let (mut th_b, mut v_b, mut w_b, mut phi_b, mut d_b) = (z, z, z, z, z);
+        let (mut phid_b, mut dd_b, mut a_b, mut xi_b) = (mu[5], mu[6], mu[3], mu[4]);
+        w_b += mu[2];
+        th_b += mu[1] * v * ct - mu[0] * v * st;
+        v_b += mu[0] * ct + mu[1] * st;
+        let (qa_b, qb_b) = (mu[7], mu[8]);
+        let idet_b = qa_b * (r1 * m + r2 * (m * s)) + qb_b * (r1 * (m * s) + r2 * a11);
+        let r1_b = (qa_b * m + qb_b * (m * s)) * idet;
+        let r2_b = (qa_b * (m * s) + qb_b * a11) * idet;
+        // a11 = (d² + s²) m + I, det = m² d² + m I, idet = 1/det.
+        let d2_b = qb_b * r2 * idet * m - idet_b * idet * idet * (m * m);
+        d_b += d * d2_b * 2.0;
+        let (mut sp_b, mut cp_b, mut st_b, mut ct_b) = (z, z, z, z);
+        let (mut src0_b, mut src1_b) = (r1_b * g0, r1_b * g1);
+        let g0_b = r1_b * src0 + r2_b * sp;
+        let g1_b = r1_b * src1 - r2_b * cp;
+        let g2_b = r1_b;
+        sp_b += r2_b * g0;
+        cp_b -= r2_b * g1;
+        let (w0_b, w1_b, w2_b) = (g0_b, g1_b, g2_b);
+        let b0_b = g0_b * (-m);
+        let b1_b = g1_b * (-m);
+        xi_b -= g2_b * inertia;
+        let (mut vo0_b, mut vo1_b, mut pd_b) = (z, z, z);
+        for (c, &(sx, sy)) in corner.iter().zip(SIGNS.iter()) {
+            let [cx, cy, vx, vy, fx, fy, tx, ty] = *c;
+            let (hx, hy) = (sx * hw, sy * hl);
+            let fx_b = w0_b - cy * w2_b;
+            let fy_b = w1_b + cx * w2_b;
+            let mut cx_b = fy * w2_b;
+            let mut cy_b = -fx * w2_b;
+            let (vx_b, vy_b) = match self.object.friction_model {
+                FrictionModel::Tanh => {
+                    let k = steep / 2.0;
+                    // f = -C tanh(k v): df/dv = -C k (1 - tanh²).
+                    let dfx = (tx * tx - 1.0) * (c_fric * k);
+                    let dfy = (ty * ty - 1.0) * (c_fric * k);
+                    (fx_b * dfx, fy_b * dfy)
+                }
+                FrictionModel::Isotropic => {
+                    let eps = 1.0 / steep;
+                    let n2 = vx * vx + vy * vy + eps * eps;
+                    let inv = n2.sqrt().recip();
+                    let inv3 = inv * inv * inv;
+                    let c = -c_fric;
+                    let dxx = (inv - vx * vx * inv3) * c;
+                    let dyy = (inv - vy * vy * inv3) * c;
+                    let dxy = vx * vy * inv3 * (-c);
+                    (fx_b * dxx + fy_b * dxy, fx_b * dxy + fy_b * dyy)
+                }
+            };
+            vo0_b += vx_b;
+            pd_b -= cy * vx_b;
+            cy_b -= pd * vx_b;
+            vo1_b += vy_b;
+            pd_b += cx * vy_b;
+            cx_b += pd * vy_b;
+            cp_b += cx_b * hx + cy_b * hy;
+            sp_b += cy_b * hx - cx_b * hy;
+        }
+        // b0, b1
+        a_b += b0_b * ct + b1_b * st;
+        ct_b += b0_b * a + b1_b * vw;
+        st_b += b1_b * a - b0_b * vw;
+        let vw_b = b1_b * ct - b0_b * st;
+        xi_b += b0_b * src0 + b1_b * src1;
+        src0_b += b0_b * xi;
+        src1_b += b1_b * xi;
+        let pw2_b = -(b0_b * rc0 + b1_b * rc1);
+        let (mut rc0_b, mut rc1_b) = (-b0_b * pw2, -b1_b * pw2);
+        let tpd_b = b0_b * cp + b1_b * sp;
+        cp_b += b0_b * tpd;
+        sp_b += b1_b * tpd;
+        pd_b += (dd * tpd_b + pd * pw2_b) * 2.0;
+        dd_b += pd * tpd_b * 2.0;
+        v_b += w * vw_b;
+        w_b += v * vw_b;
+        // vo0, vo1
+        v_b += vo0_b * ct + vo1_b * st;
+        ct_b += vo0_b * v;
+        st_b += vo1_b * v;
+        pd_b += vo0_b * src0 + vo1_b * src1;
+        src0_b += vo0_b * pd;
+        src1_b += vo1_b * pd;
+        sp_b += vo0_b * dd;
+        cp_b -= vo1_b * dd;
+        dd_b += vo0_b * sp - vo1_b * cp;
+        // src = [-rc1, rc0]
+        rc1_b -= src0_b;
+        rc0_b += src1_b;
+        cp_b += rc0_b * s - rc1_b * d;
+        sp_b += rc0_b * d + rc1_b * s;
+        d_b += rc0_b * sp - rc1_b * cp;
+        w_b += pd_b;
+        phid_b += pd_b;
+        let psi_b = sp_b * cp - cp_b * sp;
+        th_b += psi_b + st_b * ct - ct_b * st;
+        phi_b += psi_b;
+
+        (
+            f,
+            [z, z, th_b, v_b, w_b, phi_b, d_b, phid_b, dd_b],
+            [a_b, xi_b],
+        )
+    }
+
+    /// `μ ↦ (μᵀ ∂F/∂x, μᵀ ∂F/∂u)` for one RK4 interval of [`Model::rk4`].
+    pub fn rk4_vjp<T: Scalar>(
+        &self,
+        x: &[T; NX],
+        u: &[T; NU],
+        dt: f64,
+        substeps: usize,
+        lambda: &[T; NX],
+    ) -> ([T; NX], [T; NU]) {
+        let steps = substeps.max(1);
+        let h = dt / steps as f64;
+        // Forward sweep, keeping every substep's start.
+        let mut starts = Vec::with_capacity(steps);
+        let mut xs = *x;
+        for _ in 0..steps {
+            starts.push(xs);
+            xs = self.rk4(&xs, u, h, 1);
+        }
+        let axpy = |x: &[T; NX], c: f64, k: &[T; NX]| -> [T; NX] {
+            std::array::from_fn(|i| x[i] + k[i] * c)
+        };
+        let mut x_b = *lambda;
+        let mut u_b = [T::zero(); NU];
+        for x0 in starts.iter().rev() {
+            // Stage inputs of this substep.
+            let k1 = self.derivative(x0, u);
+            let x2 = axpy(x0, h / 2.0, &k1);
+            let k2 = self.derivative(&x2, u);
+            let x3 = axpy(x0, h / 2.0, &k2);
+            let k3 = self.derivative(&x3, u);
+            let x4 = axpy(x0, h, &k3);
+            let scale = |c: f64| -> [T; NX] { std::array::from_fn(|i| x_b[i] * c) };
+            let (mut k1_b, mut k2_b, mut k3_b) = (scale(h / 6.0), scale(h / 3.0), scale(h / 3.0));
+            let k4_b = scale(h / 6.0);
+            let mut acc = x_b;
+            let mut stage = |xi: &[T; NX], kb: &[T; NX], acc: &mut [T; NX]| -> [T; NX] {
+                let (_, xb, ub) = self.derivative_vjp(xi, u, kb);
+                for i in 0..NX {
+                    acc[i] += xb[i];
+                }
+                u_b[0] += ub[0];
+                u_b[1] += ub[1];
+                xb
+            };
+            let x4_b = stage(&x4, &k4_b, &mut acc);
+            for i in 0..NX {
+                k3_b[i] += x4_b[i] * h;
+            }
+            let x3_b = stage(&x3, &k3_b, &mut acc);
+            for i in 0..NX {
+                k2_b[i] += x3_b[i] * (h / 2.0);
+            }
+            let x2_b = stage(&x2, &k2_b, &mut acc);
+            for i in 0..NX {
+                k1_b[i] += x2_b[i] * (h / 2.0);
+            }
+            stage(x0, &k1_b, &mut acc);
+            x_b = acc;
+        }
+        (x_b, u_b)
+    }
+}
