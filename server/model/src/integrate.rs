@@ -26,6 +26,14 @@ impl Model {
         x
     }
 
+    /// The plant under a velocity command: the robot's velocity loop
+    /// applies the constant accelerations that reach `(v, ω)` at the end of
+    /// the period (MODEL.md section 5), integrated with `substeps` RK4 steps.
+    pub fn track_velocity(&self, x: &State, v: f64, omega: f64, dt: f64, substeps: usize) -> State {
+        let u: Control = [(v - x[3]) / dt, (omega - x[4]) / dt];
+        self.rk4(x, &u, dt, substeps)
+    }
+
     /// Integrates over `dt` with `u` held constant by adaptive Dormand–Prince
     /// 5(4), to a mixed tolerance `tol` per unit time. With `tol = 1e-12` the
     /// error is far below 1e-8 for every state the model allows.

@@ -1,0 +1,367 @@
+//! The MPC controller: one warm-started OCP per robot, answering
+//! `step(state, goal)` with the next velocity command and the plan behind
+//! it. It owns the Ipopt instance, shifts the previous solution by one
+//! interval for the warm start, restarts from several guesses when the
+//! robot is parked short of the goal, and falls back to the previous plan
+//! when a solve fails.
+
+use std::time::{Duration, Instant};
+
+use freepush_ipopt::{HessianMode, Options, Solution, SolveReport, Solver, Start, Status};
+use freepush_model::state::{ix, STATE_NAMES};
+use freepush_model::{Control, State, NU, NX};
+
+use crate::config::{Config, HessianStrategy};
+use crate::ocp::{u_index, x_index, PushProblem, BLOCK};
+
+/// The robot has "stopped short" when its plan moves the object less than
+/// this over the whole horizon while the object is farther than
+/// [`STUCK_DISTANCE`] from the goal: then the controller restarts from
+/// several guesses.
+const STUCK_MOTION: f64 = 0.02;
+const STUCK_DISTANCE: f64 = 0.05;
+
+/// A velocity command for the robot.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct Command {
+    pub v: f64,
+    pub omega: f64,
+}
+
+/// Where the command came from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum CommandSource {
+    /// The first step of this solve's plan.
+    Plan,
+    /// This solve failed or missed its deadline; the previous plan's next
+    /// step is replayed.
+    PreviousPlan,
+    /// No usable plan: stop.
+    Stop,
+}
+
+/// A measured state component that was outside the OCP's bounds and was
+/// moved onto them before planning.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Adjustment {
+    pub field: &'static str,
+    pub measured: f64,
+    pub used: f64,
+}
+
+/// The planned trajectory: `states[0]` is the (adjusted) measured state.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Plan {
+    pub states: Vec<State>,
+    pub controls: Vec<Control>,
+    /// Robot pose `[x, y, θ]` at each state.
+    pub robot: Vec<[f64; 3]>,
+    /// Object pose `[x, y, θ]` at each state.
+    pub object: Vec<[f64; 3]>,
+    /// Push force f_n at the start of each interval, N.
+    pub push_force: Vec<f64>,
+}
+
+/// The outcome of one control step.
+#[derive(Debug, Clone)]
+pub struct StepOutput {
+    pub command: Command,
+    pub source: CommandSource,
+    /// Status of the solve whose plan is reported (the best of a restart).
+    pub status: Status,
+    /// Ipopt iterations summed over all solves of this step.
+    pub iterations: u32,
+    /// Number of Ipopt solves this step made (more than one on a restart).
+    pub solves: u32,
+    /// Wall-clock time spent in the solver.
+    pub solve_time: Duration,
+    /// Whether the step's deadline stopped a solve.
+    pub deadline_missed: bool,
+    /// Objective value of the reported plan.
+    pub cost: f64,
+    /// The plan the command came from (empty when stopping).
+    pub plan: Plan,
+    pub adjustments: Vec<Adjustment>,
+}
+
+/// The last accepted plan, for warm starts and fallbacks.
+struct Previous {
+    solution: Solution,
+    plan: Plan,
+    /// Control steps since it was computed.
+    age: usize,
+}
+
+pub struct Controller {
+    config: Config,
+    solver: Solver<PushProblem>,
+    previous: Option<Previous>,
+    warm: Solution,
+    guess: Vec<f64>,
+}
+
+/// Errors that make a controller unusable (not solver outcomes, which are
+/// data in [`StepOutput`]).
+#[derive(Debug, thiserror::Error)]
+pub enum ControllerError {
+    #[error("invalid configuration: {0}")]
+    Config(#[from] freepush_model::ParamError),
+    #[error(transparent)]
+    Solver(#[from] freepush_ipopt::Error),
+}
+
+fn ipopt_options(config: &Config) -> Options {
+    Options {
+        tol: config.mpc.tol,
+        acceptable_tol: config.mpc.tol * 100.0,
+        acceptable_iter: 5,
+        max_iter: config.mpc.max_iter,
+        hessian: match config.mpc.hessian {
+            HessianStrategy::Exact => HessianMode::Exact,
+            HessianStrategy::LimitedMemory => HessianMode::LimitedMemory,
+        },
+        ..Options::default()
+    }
+}
+
+impl Controller {
+    pub fn new(config: Config) -> Result<Self, ControllerError> {
+        config.validate()?;
+        let problem = PushProblem::new(&config);
+        let solver = Solver::new(problem, &ipopt_options(&config))?;
+        let n = BLOCK * config.mpc.horizon;
+        Ok(Self {
+            config,
+            solver,
+            previous: None,
+            warm: Solution::default(),
+            guess: vec![0.0; n],
+        })
+    }
+
+    pub fn config(&self) -> &Config {
+        &self.config
+    }
+
+    /// Forgets the previous plan: the next step starts cold.
+    pub fn reset(&mut self) {
+        self.previous = None;
+    }
+
+    /// Clamps the measured state into the OCP's bounds.
+    fn adjust(&self, state: &State) -> (State, Vec<Adjustment>) {
+        let (lower, upper) = self.solver.problem().bounds();
+        let x1 = x_index(1);
+        let mut x = *state;
+        let mut adjustments = Vec::new();
+        for i in [ix::V, ix::OMEGA, ix::PHI, ix::D] {
+            let used = x[i].clamp(lower[x1 + i], upper[x1 + i]);
+            if used != x[i] {
+                adjustments.push(Adjustment {
+                    field: STATE_NAMES[i],
+                    measured: x[i],
+                    used,
+                });
+                x[i] = used;
+            }
+        }
+        (x, adjustments)
+    }
+
+    /// One control step: plan from `state` towards the object goal
+    /// `[x, y, θ]` and return the command to send now.
+    pub fn step(&mut self, state: &State, goal: [f64; 3]) -> Result<StepOutput, ControllerError> {
+        let started = Instant::now();
+        let deadline = started + Duration::from_secs_f64(self.config.mpc.deadline_ms / 1e3);
+        let (x0, adjustments) = self.adjust(state);
+        {
+            let p = self.solver.problem_mut();
+            p.set_initial_state(x0);
+            p.set_goal(goal);
+        }
+        let mut attempts = Attempts::default();
+
+        if let Some(prev) = &self.previous {
+            shift_solution(self.solver.problem(), &prev.solution, &mut self.warm);
+            let report = self.solver.solve(Start::Warm(&self.warm), Some(deadline))?;
+            attempts.record(&report, self.solver.solution());
+        }
+        let stuck = match &attempts.best {
+            Some((_, sol)) => self.is_stuck(&sol.x),
+            None => true,
+        };
+        if stuck {
+            for turn in [0.0, 1.0, -1.0] {
+                if Instant::now() >= deadline {
+                    attempts.deadline_missed = true;
+                    break;
+                }
+                self.set_guess(turn);
+                let report = self
+                    .solver
+                    .solve(Start::Primal(&self.guess), Some(deadline))?;
+                attempts.record(&report, self.solver.solution());
+            }
+        }
+
+        let solve_time = attempts.time;
+        let mut out = StepOutput {
+            command: Command::default(),
+            source: CommandSource::Stop,
+            status: attempts.last_status.unwrap_or(Status::Failed),
+            iterations: attempts.iterations,
+            solves: attempts.solves,
+            solve_time,
+            deadline_missed: attempts.deadline_missed,
+            cost: f64::NAN,
+            plan: Plan::default(),
+            adjustments,
+        };
+        if let Some((report, solution)) = attempts.best {
+            let plan = self.plan_of(&solution.x);
+            out.command = Command {
+                v: plan.states[1][ix::V],
+                omega: plan.states[1][ix::OMEGA],
+            };
+            out.source = CommandSource::Plan;
+            out.status = report.status;
+            out.cost = report.objective;
+            out.plan = plan.clone();
+            self.previous = Some(Previous {
+                solution,
+                plan,
+                age: 0,
+            });
+        } else if let Some(prev) = &mut self.previous {
+            prev.age += 1;
+            if let Some(next) = prev.plan.states.get(prev.age + 1) {
+                out.command = Command {
+                    v: next[ix::V],
+                    omega: next[ix::OMEGA],
+                };
+                out.source = CommandSource::PreviousPlan;
+                out.plan = prev.plan.clone();
+            } else {
+                self.previous = None;
+            }
+        }
+        Ok(out)
+    }
+
+    /// Whether a plan leaves the object nearly where it is although the
+    /// goal is not reached (the turn-in-place stationary point).
+    fn is_stuck(&self, w: &[f64]) -> bool {
+        let p = self.solver.problem();
+        let model = p.model();
+        let goal = p.goal();
+        let start = model.object_pose(p.initial_state());
+        let end = model.object_pose(&p.state(w, p.horizon()));
+        let motion = (end[0] - start[0]).hypot(end[1] - start[1]);
+        let distance = (goal[0] - start[0]).hypot(goal[1] - start[1]);
+        motion < STUCK_MOTION && distance > STUCK_DISTANCE
+    }
+
+    /// A rolled-out guess: accelerate to half speed while turning towards
+    /// `turn · ω_max / 2`.
+    fn set_guess(&mut self, turn: f64) {
+        let robot = self.config.robot;
+        let dt = self.config.mpc.dt;
+        let policy = move |_k: usize, x: &State| {
+            let v_target = robot.v_max / 2.0;
+            let w_target = turn * robot.omega_max / 2.0;
+            [(v_target - x[ix::V]) / dt, (w_target - x[ix::OMEGA]) / dt]
+        };
+        let mut guess = std::mem::take(&mut self.guess);
+        self.solver.problem().rollout_into(&mut guess, &policy);
+        self.guess = guess;
+    }
+
+    fn plan_of(&self, w: &[f64]) -> Plan {
+        let p = self.solver.problem();
+        let model = p.model();
+        let n = p.horizon();
+        let states: Vec<State> = (0..=n).map(|k| p.state(w, k)).collect();
+        let controls: Vec<Control> = (0..n).map(|k| p.control(w, k)).collect();
+        Plan {
+            robot: states.iter().map(|x| [x[0], x[1], x[2]]).collect(),
+            object: states.iter().map(|x| model.object_pose(x)).collect(),
+            push_force: (0..n)
+                .map(|k| model.push_force(&states[k], &controls[k]))
+                .collect(),
+            states,
+            controls,
+        }
+    }
+}
+
+/// Solves of one step and the best successful one.
+#[derive(Default)]
+struct Attempts {
+    best: Option<(SolveReport, Solution)>,
+    last_status: Option<Status>,
+    iterations: u32,
+    solves: u32,
+    time: Duration,
+    deadline_missed: bool,
+}
+
+impl Attempts {
+    fn record(&mut self, report: &SolveReport, solution: &Solution) {
+        self.iterations += report.iterations;
+        self.solves += 1;
+        self.time += report.solve_time;
+        self.last_status = Some(report.status);
+        if report.status == Status::DeadlineReached {
+            self.deadline_missed = true;
+        }
+        let better = match &self.best {
+            None => true,
+            Some((b, _)) => report.objective < b.objective - 1e-9,
+        };
+        if report.status.is_success() && better {
+            match &mut self.best {
+                Some((r, s)) => {
+                    *r = report.clone();
+                    s.clone_from(solution);
+                }
+                None => self.best = Some((report.clone(), solution.clone())),
+            }
+        }
+    }
+}
+
+/// The previous solution advanced by one interval: every block moves one
+/// step earlier and the last is extended by holding its control.
+fn shift_solution(problem: &PushProblem, prev: &Solution, out: &mut Solution) {
+    let n = problem.horizon();
+    let shift_blocks = |src: &[f64], dst: &mut Vec<f64>, width: usize| {
+        dst.clear();
+        dst.extend_from_slice(&src[width..]);
+        dst.extend_from_slice(&src[src.len() - width..]);
+    };
+    shift_blocks(&prev.x, &mut out.x, BLOCK);
+    shift_blocks(&prev.z_lower, &mut out.z_lower, BLOCK);
+    shift_blocks(&prev.z_upper, &mut out.z_upper, BLOCK);
+    // Multipliers: 9 gap rows per interval, then (optionally) one force row each.
+    out.lambda.clear();
+    out.lambda.extend_from_slice(&prev.lambda[NX..NX * n]);
+    out.lambda
+        .extend_from_slice(&prev.lambda[NX * (n - 1)..NX * n]);
+    if prev.lambda.len() > NX * n {
+        out.lambda.extend_from_slice(&prev.lambda[NX * n + 1..]);
+        out.lambda.push(prev.lambda[prev.lambda.len() - 1]);
+    }
+    // Roll the last state forward under the held control, so the final gap
+    // starts closed.
+    let last_x = problem.state(&out.x, n - 1);
+    let u = problem.control(&out.x, n - 1);
+    let next = problem
+        .model()
+        .rk4(&last_x, &u, problem.dt(), problem.substeps());
+    let (lower, upper) = problem.bounds();
+    let xi = x_index(n);
+    for i in 0..NX {
+        out.x[xi + i] = next[i].clamp(lower[xi + i], upper[xi + i]);
+    }
+    debug_assert_eq!(u_index(n - 1) + NU + NX, out.x.len());
+}

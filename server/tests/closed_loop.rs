@@ -1,0 +1,55 @@
+//! The reference scenarios (issue 2) in closed loop against the plant:
+//! each must bring the object within 5 cm of its goal in 40 s.
+
+use freepush_server::sim::{run, Plant, RunLimits, Scenario};
+use freepush_server::{Config, Controller, HessianStrategy};
+
+fn run_all(config: Config) {
+    let model = config.model();
+    let plant = Plant::new(model);
+    let mut controller = Controller::new(config).expect("controller");
+    let mut failures = Vec::new();
+    for scenario in Scenario::reference(&model) {
+        let out = run(
+            &mut controller,
+            &plant,
+            &scenario,
+            RunLimits::default(),
+            |_, _| {},
+        )
+        .unwrap();
+        let worst_ms = out
+            .steps
+            .iter()
+            .map(|s| s.solve_time.as_secs_f64() * 1e3)
+            .fold(0.0, f64::max);
+        eprintln!(
+            "{:28} reached={} error={:.3} m t={:.1} s steps={} worst={:.1} ms",
+            out.name,
+            out.reached,
+            out.final_error,
+            out.sim_time,
+            out.steps.len(),
+            worst_ms
+        );
+        if !out.reached {
+            failures.push(out.name.clone());
+        }
+    }
+    assert!(failures.is_empty(), "not reached: {failures:?}");
+}
+
+#[test]
+fn reference_scenarios_reach_their_goals_with_default_settings() {
+    run_all(Config::default());
+}
+
+#[test]
+fn reference_scenarios_reach_their_goals_with_the_other_hessian() {
+    let mut config = Config::default();
+    config.mpc.hessian = match config.mpc.hessian {
+        HessianStrategy::Exact => HessianStrategy::LimitedMemory,
+        HessianStrategy::LimitedMemory => HessianStrategy::Exact,
+    };
+    run_all(config);
+}
