@@ -123,7 +123,7 @@ pub fn simulate() -> Result<(), CliError> {
     print_json(&SimulateOutput { x: out })
 }
 
-#[derive(Deserialize)]
+#[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
 struct PlanInput {
     #[serde(default)]

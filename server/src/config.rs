@@ -11,9 +11,9 @@ use serde::{Deserialize, Serialize};
 #[serde(rename_all = "snake_case")]
 pub enum HessianStrategy {
     /// Exact second derivatives from second-order dual numbers.
+    #[default]
     Exact,
     /// Ipopt's limited-memory quasi-Newton (L-BFGS) approximation.
-    #[default]
     LimitedMemory,
 }
 
@@ -21,7 +21,8 @@ pub enum HessianStrategy {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct MpcSettings {
-    /// Number of intervals N. Default 30 (the paper's). Range [2, 200].
+    /// Number of intervals N. Default 50 (the paper uses 30, which stalls
+    /// short of goals off the pushing axis; see BENCHMARKS.md). Range [2, 200].
     pub horizon: usize,
     /// Sampling time δt, s. Default 0.1. Range (0, 1].
     pub dt: f64,
@@ -51,17 +52,18 @@ pub struct MpcSettings {
     pub deadline_ms: f64,
     /// Ipopt iteration limit per solve. Default 100.
     pub max_iter: u32,
-    /// Hessian strategy. Default `limited_memory` (the faster at equal
-    /// closed-loop quality in BENCHMARKS.md).
+    /// Hessian strategy. Default `exact` (faster and more robust than the
+    /// limited-memory approximation in BENCHMARKS.md).
     pub hessian: HessianStrategy,
-    /// Ipopt's convergence tolerance. Default 1e-6.
+    /// Ipopt's convergence tolerance. Default 1e-4 (tighter costs
+    /// iterations and buys nothing measurable in closed loop).
     pub tol: f64,
 }
 
 impl Default for MpcSettings {
     fn default() -> Self {
         Self {
-            horizon: 30,
+            horizon: 50,
             dt: 0.1,
             substeps: 1,
             q: [1.0, 1.0, 0.0],
@@ -73,7 +75,7 @@ impl Default for MpcSettings {
             deadline_ms: 50.0,
             max_iter: 100,
             hessian: HessianStrategy::default(),
-            tol: 1e-6,
+            tol: 1e-4,
         }
     }
 }

@@ -20,6 +20,10 @@ use crate::ocp::{u_index, x_index, PushProblem, BLOCK};
 /// several guesses.
 const STUCK_MOTION: f64 = 0.02;
 const STUCK_DISTANCE: f64 = 0.05;
+/// Control steps to wait after a restart round that found nothing better,
+/// so that a goal the MPC cannot reach does not cost a full deadline on
+/// every step.
+const RESTART_COOLDOWN: usize = 10;
 
 /// A velocity command for the robot.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
@@ -84,9 +88,8 @@ pub struct StepOutput {
     pub adjustments: Vec<Adjustment>,
 }
 
-/// The last accepted plan, for warm starts and fallbacks.
-struct Previous {
-    solution: Solution,
+/// The last accepted plan, replayed when a solve fails.
+struct Fallback {
     plan: Plan,
     /// Control steps since it was computed.
     age: usize,
@@ -95,9 +98,15 @@ struct Previous {
 pub struct Controller {
     config: Config,
     solver: Solver<PushProblem>,
-    previous: Option<Previous>,
+    /// What the next step warm-starts from: the last accepted solution, or
+    /// the best iterate of a step whose solves all failed (typically cut by
+    /// the deadline), so solver progress carries over between steps.
+    warm_source: Option<Solution>,
+    fallback: Option<Fallback>,
     warm: Solution,
     guess: Vec<f64>,
+    /// Steps left before restarts are tried again on a parked plan.
+    restart_cooldown: usize,
 }
 
 /// Errors that make a controller unusable (not solver outcomes, which are
@@ -133,9 +142,11 @@ impl Controller {
         Ok(Self {
             config,
             solver,
-            previous: None,
+            warm_source: None,
+            fallback: None,
             warm: Solution::default(),
             guess: vec![0.0; n],
+            restart_cooldown: 0,
         })
     }
 
@@ -145,7 +156,9 @@ impl Controller {
 
     /// Forgets the previous plan: the next step starts cold.
     pub fn reset(&mut self) {
-        self.previous = None;
+        self.warm_source = None;
+        self.fallback = None;
+        self.restart_cooldown = 0;
     }
 
     /// Clamps the measured state into the OCP's bounds.
@@ -181,16 +194,22 @@ impl Controller {
         }
         let mut attempts = Attempts::default();
 
-        if let Some(prev) = &self.previous {
-            shift_solution(self.solver.problem(), &prev.solution, &mut self.warm);
+        if let Some(source) = &self.warm_source {
+            shift_solution(self.solver.problem(), source, &mut self.warm);
             let report = self.solver.solve(Start::Warm(&self.warm), Some(deadline))?;
             attempts.record(&report, self.solver.solution());
         }
-        let stuck = match &attempts.best {
-            Some((_, sol)) => self.is_stuck(&sol.x),
+        // Restart from rolled-out guesses when there is no usable warm
+        // solution, or when it parks the robot short of the goal.
+        let restart = match &attempts.best {
+            Some((_, sol)) if self.is_stuck(&sol.x) => {
+                self.restart_cooldown = self.restart_cooldown.saturating_sub(1);
+                self.restart_cooldown == 0
+            }
+            Some(_) => false,
             None => true,
         };
-        if stuck {
+        if restart {
             for turn in [0.0, 1.0, -1.0] {
                 if Instant::now() >= deadline {
                     attempts.deadline_missed = true;
@@ -201,6 +220,11 @@ impl Controller {
                     .solver
                     .solve(Start::Primal(&self.guess), Some(deadline))?;
                 attempts.record(&report, self.solver.solution());
+            }
+            if let Some((_, sol)) = &attempts.best {
+                if self.is_stuck(&sol.x) {
+                    self.restart_cooldown = RESTART_COOLDOWN;
+                }
             }
         }
 
@@ -227,22 +251,24 @@ impl Controller {
             out.status = report.status;
             out.cost = report.objective;
             out.plan = plan.clone();
-            self.previous = Some(Previous {
-                solution,
-                plan,
-                age: 0,
-            });
-        } else if let Some(prev) = &mut self.previous {
-            prev.age += 1;
-            if let Some(next) = prev.plan.states.get(prev.age + 1) {
-                out.command = Command {
-                    v: next[ix::V],
-                    omega: next[ix::OMEGA],
-                };
-                out.source = CommandSource::PreviousPlan;
-                out.plan = prev.plan.clone();
-            } else {
-                self.previous = None;
+            self.warm_source = Some(solution);
+            self.fallback = Some(Fallback { plan, age: 0 });
+        } else {
+            if let Some(partial) = attempts.partial {
+                self.warm_source = Some(partial);
+            }
+            if let Some(fb) = &mut self.fallback {
+                fb.age += 1;
+                if let Some(next) = fb.plan.states.get(fb.age + 1) {
+                    out.command = Command {
+                        v: next[ix::V],
+                        omega: next[ix::OMEGA],
+                    };
+                    out.source = CommandSource::PreviousPlan;
+                    out.plan = fb.plan.clone();
+                } else {
+                    self.fallback = None;
+                }
             }
         }
         Ok(out)
@@ -298,6 +324,9 @@ impl Controller {
 #[derive(Default)]
 struct Attempts {
     best: Option<(SolveReport, Solution)>,
+    /// The least infeasible iterate of the failed solves.
+    partial: Option<Solution>,
+    partial_violation: f64,
     last_status: Option<Status>,
     iterations: u32,
     solves: u32,
@@ -318,6 +347,14 @@ impl Attempts {
             None => true,
             Some((b, _)) => report.objective < b.objective - 1e-9,
         };
+        if !report.status.is_success()
+            && report.solution_updated
+            && report.objective.is_finite()
+            && (self.partial.is_none() || report.constraint_violation < self.partial_violation)
+        {
+            self.partial = Some(solution.clone());
+            self.partial_violation = report.constraint_violation;
+        }
         if report.status.is_success() && better {
             match &mut self.best {
                 Some((r, s)) => {

@@ -489,3 +489,135 @@ impl Problem for PushProblem {
         values.iter().all(|v| v.is_finite())
     }
 }
+
+#[cfg(test)]
+mod tests {
+    //! The assembled sparse derivatives of the NLP against central finite
+    //! differences of the NLP's own functions, with every optional term on.
+
+    use super::*;
+
+    fn problem() -> PushProblem {
+        let mut config = Config::default();
+        config.mpc.horizon = 4;
+        config.mpc.substeps = 2;
+        config.mpc.stage_position_weight = 0.3;
+        config.mpc.q = [1.0, 2.0, 0.5];
+        config.mpc.min_push_force = Some(0.1);
+        let mut p = PushProblem::new(&config);
+        p.set_initial_state([0.1, -0.2, 0.3, 0.15, 0.1, 0.2, 0.05, 0.1, -0.05]);
+        p.set_goal([1.5, 0.7, 0.4]);
+        p
+    }
+
+    fn point(p: &PushProblem) -> Vec<f64> {
+        // A point off the dynamics (non-zero gaps) with every variable moved.
+        let mut w = vec![0.0; p.num_variables()];
+        p.rollout_into(&mut w, &|k, _| [0.2 - 0.1 * k as f64, 0.3]);
+        for (i, wi) in w.iter_mut().enumerate() {
+            *wi += 0.01 * ((i * 7 % 11) as f64 - 5.0);
+        }
+        w
+    }
+
+    fn lagrangian_gradient(p: &mut PushProblem, w: &[f64], sigma: f64, lambda: &[f64]) -> Vec<f64> {
+        let n = p.num_variables();
+        let mut grad = vec![0.0; n];
+        assert!(p.objective_gradient(w, true, &mut grad));
+        let structure = p.jacobian_structure();
+        let mut values = vec![0.0; structure.len()];
+        assert!(p.jacobian_values(w, true, &mut values));
+        let mut g: Vec<f64> = grad.iter().map(|x| sigma * x).collect();
+        for (&(r, c), v) in structure.iter().zip(&values) {
+            g[c] += lambda[r] * v;
+        }
+        g
+    }
+
+    #[test]
+    fn gradient_and_jacobian_match_finite_differences() {
+        let mut p = problem();
+        let w = point(&p);
+        let (n, m) = (p.num_variables(), p.num_constraints());
+        let mut grad = vec![0.0; n];
+        assert!(p.objective_gradient(&w, true, &mut grad));
+        let structure = p.jacobian_structure();
+        let mut values = vec![0.0; structure.len()];
+        assert!(p.jacobian_values(&w, true, &mut values));
+        let mut dense = vec![vec![0.0; n]; m];
+        for (&(r, c), v) in structure.iter().zip(&values) {
+            dense[r][c] += v;
+        }
+        let h = 1e-6;
+        for j in 0..n {
+            let (mut wp, mut wm) = (w.clone(), w.clone());
+            wp[j] += h;
+            wm[j] -= h;
+            let fd =
+                (p.objective(&wp, true).unwrap() - p.objective(&wm, true).unwrap()) / (2.0 * h);
+            assert!(
+                (fd - grad[j]).abs() < 1e-6 * (1.0 + fd.abs()),
+                "∂f/∂w{j}: {} vs {fd}",
+                grad[j]
+            );
+            let (mut gp, mut gm) = (vec![0.0; m], vec![0.0; m]);
+            assert!(p.constraints(&wp, true, &mut gp));
+            assert!(p.constraints(&wm, true, &mut gm));
+            for i in 0..m {
+                let fd = (gp[i] - gm[i]) / (2.0 * h);
+                assert!(
+                    (fd - dense[i][j]).abs() < 1e-6 * (1.0 + fd.abs()),
+                    "∂g{i}/∂w{j}: {} vs {fd}",
+                    dense[i][j]
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn hessian_matches_finite_differences_of_the_lagrangian_gradient() {
+        let mut p = problem();
+        p.exact_hessian = true;
+        let w = point(&p);
+        let (n, m) = (p.num_variables(), p.num_constraints());
+        let lambda: Vec<f64> = (0..m).map(|i| ((i * 5 % 7) as f64 - 3.0) * 0.2).collect();
+        let sigma = 0.7;
+        let structure = p.hessian_structure();
+        assert!(
+            structure.iter().all(|&(r, c)| r >= c),
+            "lower triangle only"
+        );
+        let mut values = vec![0.0; structure.len()];
+        assert!(p.hessian_values(&w, true, sigma, &lambda, true, &mut values));
+        let mut dense = vec![vec![0.0; n]; n];
+        for (&(r, c), v) in structure.iter().zip(&values) {
+            dense[r][c] += v;
+            if r != c {
+                dense[c][r] += v;
+            }
+        }
+        let h = 1e-5;
+        for j in 0..n {
+            let (mut wp, mut wm) = (w.clone(), w.clone());
+            wp[j] += h;
+            wm[j] -= h;
+            let gp = lagrangian_gradient(&mut p, &wp, sigma, &lambda);
+            let gm = lagrangian_gradient(&mut p, &wm, sigma, &lambda);
+            for i in 0..n {
+                let fd = (gp[i] - gm[i]) / (2.0 * h);
+                assert!(
+                    (fd - dense[i][j]).abs() < 1e-6 * (1.0 + fd.abs()),
+                    "H[{i}][{j}]: {} vs {fd}",
+                    dense[i][j]
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn limited_memory_mode_reports_no_hessian_structure() {
+        let mut config = Config::default();
+        config.mpc.hessian = HessianStrategy::LimitedMemory;
+        assert!(PushProblem::new(&config).hessian_structure().is_empty());
+    }
+}

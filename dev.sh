@@ -1,0 +1,83 @@
+#!/usr/bin/env bash
+# freepush developer entry point. Installs what it needs when missing.
+#   ./dev.sh demo    closed-loop push demo through the gRPC server
+#   ./dev.sh test    the whole test suite (format, lints, unit, end-to-end, container)
+#   ./dev.sh bench   closed-loop MPC benchmark (freepush-server bench)
+set -euo pipefail
+cd "$(dirname "$0")"
+
+APT_PACKAGES=(coinor-libipopt-dev g++ cmake pkg-config libclang-dev protobuf-compiler)
+
+log() { printf '\033[1m==> %s\033[0m\n' "$*" >&2; }
+
+ensure_apt() {
+  local missing=()
+  for p in "${APT_PACKAGES[@]}"; do
+    dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || missing+=("$p")
+  done
+  if [ ${#missing[@]} -gt 0 ]; then
+    log "installing Debian packages: ${missing[*]}"
+    local sudo=""
+    [ "$(id -u)" -eq 0 ] || sudo="sudo"
+    $sudo apt-get update -qq
+    DEBIAN_FRONTEND=noninteractive $sudo apt-get install -y -qq "${missing[@]}"
+  fi
+}
+
+ensure_rust() {
+  if ! command -v cargo >/dev/null 2>&1; then
+    [ -x "$HOME/.cargo/bin/cargo" ] && export PATH="$HOME/.cargo/bin:$PATH"
+  fi
+  if ! command -v cargo >/dev/null 2>&1; then
+    log "installing the Rust toolchain with rustup"
+    command -v curl >/dev/null 2>&1 || { ensure_apt_one curl; }
+    curl --proto '=https' --tlsv1.2 -sSf https://sh.rustup.rs | sh -s -- -y --profile minimal -c rustfmt,clippy
+    export PATH="$HOME/.cargo/bin:$PATH"
+  fi
+  for c in rustfmt clippy; do
+    if ! cargo "${c/rustfmt/fmt}" --version >/dev/null 2>&1; then
+      command -v rustup >/dev/null 2>&1 && rustup component add "$c"
+    fi
+  done
+}
+
+ensure_apt_one() {
+  local sudo=""
+  [ "$(id -u)" -eq 0 ] || sudo="sudo"
+  $sudo apt-get update -qq && DEBIAN_FRONTEND=noninteractive $sudo apt-get install -y -qq "$@"
+}
+
+build_release() {
+  log "building release binaries"
+  cargo build --release --workspace --bins
+}
+
+cmd=${1:-}
+shift || true
+case "$cmd" in
+  demo)
+    ensure_apt; ensure_rust; build_release
+    log "closed-loop demo (starts a local freepush-server on a free loopback port)"
+    exec target/release/freepush demo "$@"
+    ;;
+  test)
+    ensure_apt; ensure_rust
+    log "cargo fmt --check"
+    cargo fmt --all -- --check
+    log "cargo clippy"
+    cargo clippy --workspace --all-targets -- -D warnings
+    build_release
+    log "cargo test (release)"
+    cargo test --release --workspace
+    log "container image: docker/verify.sh"
+    bash docker/verify.sh
+    ;;
+  bench)
+    ensure_apt; ensure_rust; build_release
+    exec target/release/freepush-server bench "$@"
+    ;;
+  *)
+    echo "usage: ./dev.sh demo|test|bench [args]" >&2
+    exit 2
+    ;;
+esac
