@@ -12,18 +12,15 @@ pub mod dae;
 pub mod dynamics;
 pub mod integrate;
 pub mod params;
+pub mod scalar;
 pub mod sens;
 pub mod state;
 
 pub use contact::{ContactEstimate, Observation};
 pub use dynamics::{Model, Pose};
 pub use params::{FrictionModel, ObjectParams, ParamError, RobotParams};
+pub use scalar::{Dual, Scalar};
 pub use state::{Control, State, NU, NX};
-
-/// The scalar types the model is written over: `f64` for values and
-/// `num-dual` numbers for exact derivatives.
-pub trait Scalar: num_dual::DualNum<Primitive = f64> + Copy {}
-impl<T: num_dual::DualNum<Primitive = f64> + Copy> Scalar for T {}
 
 #[cfg(test)]
 mod tests;

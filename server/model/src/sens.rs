@@ -7,10 +7,9 @@
 //! `(x_r, y_r)` columns of the step Jacobian are unit columns and their
 //! second derivatives vanish. This keeps the second-order duals at 9×9.
 
-use nalgebra::Const;
-use num_dual::{Derivative, Dual2SVec64, DualSVec64};
+use num_dual::Dual2SVec64;
 
-use crate::Scalar;
+use crate::scalar::{Dual, Scalar};
 
 use crate::dynamics::Model;
 use crate::state::{Control, State, NU, NX};
@@ -33,23 +32,16 @@ fn seed<D: Scalar>(x: &State, u: &Control, unit: impl Fn(f64, usize) -> D) -> ([
     (xd, ud)
 }
 
-fn first(re: f64, i: usize) -> DualSVec64<NZ> {
-    DualSVec64::new(
-        re,
-        Derivative::derivative_generic(Const::<NZ>, Const::<1>, i),
-    )
+fn first(re: f64, i: usize) -> Dual<NZ> {
+    Dual::variable(re, i)
 }
 
 fn second(re: f64, i: usize) -> Dual2SVec64<NZ> {
     Dual2SVec64::from_re(re).derivative(i)
 }
 
-fn gradient_of(d: &DualSVec64<NZ>) -> [f64; NZ] {
-    let mut g = [0.0; NZ];
-    if let Some(v) = d.eps.0.as_ref() {
-        g.copy_from_slice(v.as_slice());
-    }
-    g
+fn gradient_of(d: &Dual<NZ>) -> [f64; NZ] {
+    d.eps
 }
 
 fn hessian_of(d: &Dual2SVec64<NZ>) -> [[f64; NZ]; NZ] {
@@ -104,7 +96,7 @@ impl Model {
         lambda: &[f64; NX],
     ) -> [[f64; NZ]; NZ] {
         let (xd, ud) = seed(x, u, first);
-        let l = lambda.map(DualSVec64::<NZ>::from_re);
+        let l = lambda.map(Dual::<NZ>::from);
         let (xb, ub) = self.rk4_vjp(&xd, &ud, dt, substeps, &l);
         let mut h = [[0.0; NZ]; NZ];
         for (a, row) in h.iter_mut().enumerate() {
