@@ -154,6 +154,13 @@ impl Controller {
         &self.config
     }
 
+    /// Changes the per-step wall-clock deadline, ms (must be > 0).
+    pub fn set_deadline_ms(&mut self, ms: f64) -> Result<(), ControllerError> {
+        freepush_model::params::check_positive("mpc.deadline_ms", ms)?;
+        self.config.mpc.deadline_ms = ms;
+        Ok(())
+    }
+
     /// Forgets the previous plan: the next step starts cold.
     pub fn reset(&mut self) {
         self.warm_source = None;

@@ -1,0 +1,128 @@
+//! The offline subcommands as a script would use them: JSON on stdin,
+//! JSON on stdout, one-line errors with exit code 2.
+
+use std::io::Write;
+use std::process::{Command, Output, Stdio};
+
+use freepush_model::{Model, ObjectParams, RobotParams};
+
+fn run(args: &[&str], stdin: &str) -> Output {
+    let mut child = Command::new(env!("CARGO_BIN_EXE_freepush-server"))
+        .args(args)
+        .stdin(Stdio::piped())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("start freepush-server");
+    child
+        .stdin
+        .take()
+        .unwrap()
+        .write_all(stdin.as_bytes())
+        .unwrap();
+    child.wait_with_output().unwrap()
+}
+
+fn json(out: &Output) -> serde_json::Value {
+    assert!(
+        out.status.success(),
+        "exit {:?}: {}",
+        out.status,
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_slice(&out.stdout).expect("JSON on stdout")
+}
+
+#[test]
+fn simulate_matches_the_exact_flow_to_1e_8() {
+    let x0 = [0.0, 0.0, 0.1, 0.1, 0.05, 0.05, 0.02, 0.0, 0.0];
+    let u = [[0.2, 0.1], [0.1, -0.3], [-0.2, 0.4], [0.0, 0.0]];
+    let input = serde_json::json!({"x0": x0, "u": u, "dt": 0.1}).to_string();
+    let v = json(&run(&["simulate"], &input));
+    let xs = v["x"].as_array().unwrap();
+    assert_eq!(xs.len(), u.len());
+    // Reference: the exact flow approximated by RK4 with 20 000 steps per
+    // control (error ~1e-17 per unit time).
+    let model = Model::new(RobotParams::default(), ObjectParams::default());
+    let mut x = x0;
+    for (k, uk) in u.iter().enumerate() {
+        x = model.rk4(&x, uk, 0.1, 20_000);
+        for i in 0..9 {
+            let got = xs[k][i].as_f64().unwrap();
+            assert!((got - x[i]).abs() < 1e-8, "x[{k}][{i}] = {got} vs {}", x[i]);
+        }
+    }
+}
+
+#[test]
+fn plan_returns_a_command_and_the_whole_plan() {
+    let input = r#"{"config": {"mpc": {"horizon": 20, "deadline_ms": 5000}},
+                    "state": [0,0,0,0,0,0,0,0,0], "goal": [1.5, 0.2, 0]}"#;
+    let v = json(&run(&["plan"], input));
+    assert!(
+        matches!(v["status"].as_str(), Some("converged" | "acceptable")),
+        "{v}"
+    );
+    assert_eq!(v["plan"]["x"].as_array().unwrap().len(), 21);
+    assert_eq!(v["plan"]["u"].as_array().unwrap().len(), 20);
+    let vel = v["v"].as_f64().unwrap();
+    assert!(vel > 0.0 && vel <= 0.3 + 1e-9, "v = {vel}");
+    assert_eq!(v["v"], v["plan"]["x"][1][3]);
+}
+
+#[test]
+fn bad_input_is_one_line_naming_the_field_with_exit_code_2() {
+    let cases = [
+        (
+            vec!["plan"],
+            r#"{"state": [0,0,0,0,0,0,0,0,0], "goal": [1,0,0], "config": {"mpc": {"horizon": 1}}}"#,
+            "config.mpc.horizon",
+        ),
+        (
+            vec!["plan"],
+            r#"{"state": [0,0,0], "goal": [1,0,0]}"#,
+            "state",
+        ),
+        (
+            vec!["plan"],
+            r#"{"state": [0,0,0,0,0,0,0,0,0], "goal": [1,0,0], "config": {"object": {"colour": 1}}}"#,
+            "config.object",
+        ),
+        (
+            vec!["simulate"],
+            r#"{"x0": [0,0,0,0,0,0,0,0,0], "u": [[0,0]], "dt": 0}"#,
+            "dt",
+        ),
+        (
+            vec!["simulate"],
+            r#"{"x0": [0,0,0,0,0,0,0,0,0], "u": [[0,0]], "config": {"robot": {"radius": -1}}}"#,
+            "config.robot.radius",
+        ),
+        (vec!["simulate"], "not json", "invalid input"),
+    ];
+    for (args, input, field) in cases {
+        let out = run(&args, input);
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(2), "{args:?} {input}: {err}");
+        assert_eq!(err.lines().count(), 1, "one line: {err}");
+        assert!(err.contains(field), "`{err}` should name {field}");
+        assert!(out.stdout.is_empty());
+    }
+}
+
+#[test]
+fn bench_json_reports_every_field() {
+    let v = json(&run(
+        &["bench", "--json", "--scenario", "straight_1.5m"],
+        "",
+    ));
+    let s = &v["scenarios"][0];
+    assert_eq!(s["name"], "straight_1.5m");
+    assert_eq!(s["reached"], true);
+    assert!(s["final_error_m"].as_f64().unwrap() <= 0.05);
+    for key in ["p50", "p90", "p99", "max"] {
+        assert!(s["solve_ms"][key].as_f64().unwrap() > 0.0, "{key}");
+    }
+    assert!(s["iterations"]["max"].as_f64().unwrap() >= s["iterations"]["p50"].as_f64().unwrap());
+    assert!(v["cold_solve_ms"].as_f64().unwrap() > 0.0);
+}

@@ -1,0 +1,98 @@
+//! Controller behaviour that the closed-loop scenarios do not isolate:
+//! warm starts, clamping of measured states, fallbacks and their limits.
+
+use freepush_server::{CommandSource, Config, Controller, Status};
+
+const START: [f64; 9] = [0.0; 9];
+const GOAL: [f64; 3] = [1.5, 0.3, 0.0];
+
+fn config() -> Config {
+    let mut c = Config::default();
+    c.mpc.horizon = 30;
+    c.mpc.deadline_ms = 5000.0;
+    c
+}
+
+#[test]
+fn warm_start_needs_fewer_iterations_than_the_cold_start() {
+    let mut ctl = Controller::new(config()).unwrap();
+    let cold = ctl.step(&START, GOAL).unwrap();
+    assert!(cold.status == Status::Converged || cold.status == Status::Acceptable);
+    assert_eq!(cold.source, CommandSource::Plan);
+    // The next measured state is the plan's own prediction.
+    let next = cold.plan.states[1];
+    let warm = ctl.step(&next, GOAL).unwrap();
+    assert_eq!(warm.solves, 1, "a good warm start needs no restart");
+    assert!(
+        warm.iterations < cold.iterations,
+        "warm {} vs cold {}",
+        warm.iterations,
+        cold.iterations
+    );
+    // The command is the plan's first velocities (MODEL.md section 5).
+    let x1 = warm.plan.states[1];
+    assert_eq!((warm.command.v, warm.command.omega), (x1[3], x1[4]));
+    let u0 = warm.plan.controls[0];
+    assert!((x1[3] - (next[3] + u0[0] * 0.1)).abs() < 1e-12);
+}
+
+#[test]
+fn out_of_bound_measurements_are_clamped_and_reported() {
+    let mut ctl = Controller::new(config()).unwrap();
+    let mut x = START;
+    x[3] = -0.02; // sensor noise: a small backwards speed
+    x[5] = 75f64.to_radians(); // φ beyond the 60° bound
+    let out = ctl.step(&x, GOAL).unwrap();
+    let fields: Vec<_> = out.adjustments.iter().map(|a| a.field).collect();
+    assert_eq!(fields, ["v_r", "phi"]);
+    assert_eq!(out.adjustments[0].used, 0.0);
+    assert!((out.adjustments[1].used - 60f64.to_radians()).abs() < 1e-12);
+    assert_eq!(out.plan.states[0][3], 0.0);
+    assert!(out.status == Status::Converged || out.status == Status::Acceptable);
+}
+
+#[test]
+fn a_missed_deadline_replays_the_previous_plan_then_stops() {
+    let mut c = config();
+    c.mpc.horizon = 10;
+    let mut ctl = Controller::new(c).unwrap();
+    let first = ctl.step(&START, GOAL).unwrap();
+    assert_eq!(first.source, CommandSource::Plan);
+    // From now on every solve is cut before its first iteration.
+    ctl.set_deadline_ms(1e-6).unwrap();
+    let x = first.plan.states[1];
+    for age in 1..=9 {
+        let out = ctl.step(&x, GOAL).unwrap();
+        assert!(out.deadline_missed);
+        assert_eq!(out.status, Status::DeadlineReached);
+        assert_eq!(out.source, CommandSource::PreviousPlan, "age {age}");
+        let expect = first.plan.states[age + 1];
+        assert_eq!((out.command.v, out.command.omega), (expect[3], expect[4]));
+    }
+    let out = ctl.step(&x, GOAL).unwrap();
+    assert_eq!(
+        out.source,
+        CommandSource::Stop,
+        "a 10-interval plan is used up"
+    );
+    assert_eq!((out.command.v, out.command.omega), (0.0, 0.0));
+    // With time again, planning resumes.
+    ctl.set_deadline_ms(5000.0).unwrap();
+    assert_eq!(ctl.step(&x, GOAL).unwrap().source, CommandSource::Plan);
+}
+
+#[test]
+fn a_goal_off_the_pushing_axis_gets_the_robot_moving() {
+    // Goal 60° to the left: turning in place is a stationary point of the
+    // terminal cost; the restarts must find a plan that moves the object.
+    let mut c = Config::default();
+    c.mpc.deadline_ms = 5000.0;
+    let mut ctl = Controller::new(c).unwrap();
+    let model = ctl.config().model();
+    let p = model.object_pose(&START);
+    let goal = [p[0] + 0.5, p[1] + 0.866, 0.0];
+    let out = ctl.step(&START, goal).unwrap();
+    let end = out.plan.object.last().unwrap();
+    let moved = (end[0] - p[0]).hypot(end[1] - p[1]);
+    assert!(moved > 0.1, "planned object motion {moved} m");
+}
