@@ -217,7 +217,7 @@ impl Controller {
             None => true,
         };
         if restart {
-            for turn in [0.0, 1.0, -1.0] {
+            for turn in self.guess_order(&x0, goal) {
                 if Instant::now() >= deadline {
                     attempts.deadline_missed = true;
                     break;
@@ -292,6 +292,21 @@ impl Controller {
         let motion = (end[0] - start[0]).hypot(end[1] - start[1]);
         let distance = (goal[0] - start[0]).hypot(goal[1] - start[1]);
         motion < STUCK_MOTION && distance > STUCK_DISTANCE
+    }
+
+    /// Turn directions of the restart guesses, the one towards the goal
+    /// first, so that a deadline that cuts the round keeps the likeliest.
+    fn guess_order(&self, x0: &State, goal: [f64; 3]) -> [f64; 3] {
+        let bearing = freepush_model::contact::wrap_angle(
+            (goal[1] - x0[ix::Y]).atan2(goal[0] - x0[ix::X]) - x0[ix::THETA],
+        );
+        if bearing > 0.2 {
+            [1.0, 0.0, -1.0]
+        } else if bearing < -0.2 {
+            [-1.0, 0.0, 1.0]
+        } else {
+            [0.0, 1.0, -1.0]
+        }
     }
 
     /// A rolled-out guess: accelerate to half speed while turning towards
