@@ -429,7 +429,7 @@ pub fn demo(config: Config, scenario: &str) -> Result<bool, CliError> {
     let steps_per_report = (1.0 / config.mpc.dt).round().max(1.0) as usize;
     let out = run(&mut controller, &plant, &scenario, limits, |r, error| {
         let k = (r.time / config.mpc.dt).round() as usize;
-        if k % steps_per_report == 0 {
+        if k.is_multiple_of(steps_per_report) {
             println!(
                 "t = {:5.1} s  object ({:6.3}, {:6.3})  to goal {:.3} m  v {:.3} m/s  ω {:+.3} rad/s  f_n {:5.2} N  {} in {:.1} ms",
                 r.time,

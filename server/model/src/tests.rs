@@ -396,11 +396,15 @@ fn estimate_recovers_the_state_from_poses_and_twist() {
 
 #[test]
 fn params_reject_invalid_values_naming_the_field() {
-    let mut o = ObjectParams::default();
-    o.mass = -1.0;
+    let o = ObjectParams {
+        mass: -1.0,
+        ..ObjectParams::default()
+    };
     assert_eq!(o.validate().unwrap_err().field, "object.mass");
-    let mut r = RobotParams::default();
-    r.v_max = f64::NAN;
+    let r = RobotParams {
+        v_max: f64::NAN,
+        ..RobotParams::default()
+    };
     assert_eq!(r.validate().unwrap_err().field, "robot.v_max");
     let parsed: Result<ObjectParams, _> = serde_json::from_str(r#"{"mass": 2, "colour": 1}"#);
     assert!(parsed.unwrap_err().to_string().contains("colour"));
