@@ -1,0 +1,270 @@
+//! The private protocol between the front process and its solver workers
+//! (`freepush-server worker`): frames of a 4-byte little-endian length and a
+//! prost-encoded message, requests on the worker's stdin, responses on its
+//! stdout. Every request carries an id echoed by its response; a worker
+//! answers its requests in order, one at a time. `Close` has no response.
+//!
+//! Configurations travel as the canonical `freepush.v1.Config` of the
+//! checked [`crate::Config`] (every field set, see
+//! [`super::convert::config_to_proto`]), once per session or Plan call;
+//! states, goals and results as packed doubles. Doubles keep their bits.
+
+use freepush_proto::v1 as pb;
+
+/// Frames larger than this are a protocol error (a plan at the largest
+/// horizon is ~20 kB).
+pub const MAX_FRAME: usize = 64 << 20;
+
+#[derive(Clone, PartialEq, prost::Message)]
+pub struct Request {
+    #[prost(uint64, tag = "1")]
+    pub id: u64,
+    #[prost(oneof = "request::Body", tags = "2, 3, 4, 5, 6")]
+    pub body: Option<request::Body>,
+}
+
+pub mod request {
+    #[derive(Clone, PartialEq, prost::Oneof)]
+    pub enum Body {
+        /// Create the controller of a session.
+        #[prost(message, tag = "2")]
+        Open(super::Open),
+        /// One control step of a session.
+        #[prost(message, tag = "3")]
+        Step(super::Step),
+        /// Drop a session's controller (no response).
+        #[prost(message, tag = "4")]
+        Close(super::Close),
+        /// A one-shot cold-started solve.
+        #[prost(message, tag = "5")]
+        Plan(super::PlanCall),
+        /// Answered at once by `Pong` (start-up check, overhead measurement).
+        #[prost(message, tag = "6")]
+        Ping(super::Ping),
+    }
+}
+
+#[derive(Clone, PartialEq, prost::Message)]
+pub struct Open {
+    #[prost(uint64, tag = "1")]
+    pub session: u64,
+    #[prost(message, optional, tag = "2")]
+    pub config: Option<pb::Config>,
+}
+
+#[derive(Clone, PartialEq, prost::Message)]
+pub struct Step {
+    #[prost(uint64, tag = "1")]
+    pub session: u64,
+    /// The 9 state values.
+    #[prost(double, repeated, tag = "2")]
+    pub state: Vec<f64>,
+    /// `[x, y, θ]`.
+    #[prost(double, repeated, tag = "3")]
+    pub goal: Vec<f64>,
+    #[prost(bool, tag = "4")]
+    pub include_plan: bool,
+}
+
+#[derive(Clone, PartialEq, prost::Message)]
+pub struct Close {
+    #[prost(uint64, tag = "1")]
+    pub session: u64,
+}
+
+#[derive(Clone, PartialEq, prost::Message)]
+pub struct PlanCall {
+    #[prost(message, optional, tag = "1")]
+    pub config: Option<pb::Config>,
+    #[prost(double, repeated, tag = "2")]
+    pub state: Vec<f64>,
+    #[prost(double, repeated, tag = "3")]
+    pub goal: Vec<f64>,
+}
+
+#[derive(Clone, PartialEq, prost::Message)]
+pub struct Ping {
+    #[prost(bytes = "vec", tag = "1")]
+    pub payload: Vec<u8>,
+}
+
+#[derive(Clone, PartialEq, prost::Message)]
+pub struct Response {
+    #[prost(uint64, tag = "1")]
+    pub id: u64,
+    #[prost(oneof = "response::Body", tags = "2, 3, 4, 5")]
+    pub body: Option<response::Body>,
+}
+
+pub mod response {
+    #[derive(Clone, PartialEq, prost::Oneof)]
+    pub enum Body {
+        #[prost(message, tag = "2")]
+        Opened(super::Opened),
+        /// The result of a `Step` or a `Plan`.
+        #[prost(message, tag = "3")]
+        Stepped(super::StepResult),
+        #[prost(message, tag = "4")]
+        Error(super::Failure),
+        #[prost(message, tag = "5")]
+        Pong(super::Ping),
+    }
+}
+
+#[derive(Clone, PartialEq, prost::Message)]
+pub struct Opened {
+    /// The worker's process id.
+    #[prost(uint32, tag = "1")]
+    pub pid: u32,
+}
+
+#[derive(Clone, PartialEq, prost::Message)]
+pub struct Adjustment {
+    #[prost(string, tag = "1")]
+    pub field: String,
+    #[prost(double, tag = "2")]
+    pub measured: f64,
+    #[prost(double, tag = "3")]
+    pub used: f64,
+}
+
+/// A [`crate::StepOutput`] on the wire; enums as their `freepush.v1` values.
+#[derive(Clone, PartialEq, prost::Message)]
+pub struct StepResult {
+    #[prost(double, tag = "1")]
+    pub v: f64,
+    #[prost(double, tag = "2")]
+    pub omega: f64,
+    #[prost(enumeration = "pb::CommandSource", tag = "3")]
+    pub source: i32,
+    #[prost(enumeration = "pb::SolveStatus", tag = "4")]
+    pub status: i32,
+    #[prost(uint32, tag = "5")]
+    pub iterations: u32,
+    #[prost(uint32, tag = "6")]
+    pub solves: u32,
+    #[prost(uint64, tag = "7")]
+    pub solve_time_ns: u64,
+    #[prost(bool, tag = "8")]
+    pub deadline_missed: bool,
+    #[prost(double, tag = "9")]
+    pub cost: f64,
+    /// The plan's first push force (0 without a plan).
+    #[prost(double, tag = "10")]
+    pub push_force: f64,
+    #[prost(message, repeated, tag = "11")]
+    pub adjustments: Vec<Adjustment>,
+    /// The plan, when asked for.
+    #[prost(message, optional, tag = "12")]
+    pub plan: Option<pb::Trajectory>,
+    /// Time the worker spent on the request, from decoding it to encoding
+    /// the answer, ns (what the transport adds is the rest).
+    #[prost(uint64, tag = "13")]
+    pub handle_time_ns: u64,
+}
+
+#[derive(Clone, Copy, PartialEq, Eq, Debug, prost::Enumeration)]
+#[repr(i32)]
+pub enum FailureKind {
+    /// A bug or a caught panic.
+    Internal = 0,
+    /// The request was refused (bad configuration, unknown session).
+    InvalidArgument = 1,
+    /// The session is unknown to this worker.
+    UnknownSession = 2,
+}
+
+#[derive(Clone, PartialEq, prost::Message)]
+pub struct Failure {
+    #[prost(enumeration = "FailureKind", tag = "1")]
+    pub kind: i32,
+    #[prost(string, tag = "2")]
+    pub message: String,
+    /// For `InvalidArgument`: the field, relative to the `Config` message.
+    #[prost(string, tag = "3")]
+    pub field: String,
+}
+
+/// `len (u32 LE) ‖ message` in one buffer.
+pub fn frame<M: prost::Message>(m: &M) -> Vec<u8> {
+    let len = m.encoded_len();
+    let mut buf = Vec::with_capacity(4 + len);
+    buf.extend_from_slice(&(len as u32).to_le_bytes());
+    m.encode(&mut buf).expect("a Vec grows as needed");
+    buf
+}
+
+/// Reads one frame's body; `Ok(None)` on a clean end of stream.
+pub fn read_frame_sync(r: &mut impl std::io::Read) -> std::io::Result<Option<Vec<u8>>> {
+    let mut len = [0u8; 4];
+    match r.read_exact(&mut len) {
+        Ok(()) => {}
+        Err(e) if e.kind() == std::io::ErrorKind::UnexpectedEof => return Ok(None),
+        Err(e) => return Err(e),
+    }
+    let len = u32::from_le_bytes(len) as usize;
+    if len > MAX_FRAME {
+        return Err(std::io::Error::new(
+            std::io::ErrorKind::InvalidData,
+            format!("frame of {len} bytes exceeds {MAX_FRAME}"),
+        ));
+    }
+    let mut body = vec![0u8; len];
+    r.read_exact(&mut body)?;
+    Ok(Some(body))
+}
+
+/// Async counterpart of [`read_frame_sync`].
+pub async fn read_frame<R: tokio::io::AsyncRead + Unpin>(
+    r: &mut R,
+) -> std::io::Result<Option<Vec<u8>>> {
+    use tokio::io::AsyncReadExt;
+    let mut len = [0u8; 4];
+    match r.read_exact(&mut len).await {
+        Ok(_) => {}
+        Err(e) if e.kind() == std::io::ErrorKind::UnexpectedEof => return Ok(None),
+        Err(e) => return Err(e),
+    }
+    let len = u32::from_le_bytes(len) as usize;
+    if len > MAX_FRAME {
+        return Err(std::io::Error::new(
+            std::io::ErrorKind::InvalidData,
+            format!("frame of {len} bytes exceeds {MAX_FRAME}"),
+        ));
+    }
+    let mut body = vec![0u8; len];
+    r.read_exact(&mut body).await?;
+    Ok(Some(body))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use prost::Message;
+
+    #[test]
+    fn frames_round_trip() {
+        let req = Request {
+            id: 42,
+            body: Some(request::Body::Step(Step {
+                session: 3,
+                state: vec![0.5; 9],
+                goal: vec![1.0, 2.0, -0.1],
+                include_plan: true,
+            })),
+        };
+        let bytes = frame(&req);
+        let mut cursor = std::io::Cursor::new(bytes);
+        let body = read_frame_sync(&mut cursor).unwrap().unwrap();
+        assert_eq!(Request::decode(body.as_slice()).unwrap(), req);
+        assert!(read_frame_sync(&mut cursor).unwrap().is_none());
+    }
+
+    #[test]
+    fn oversized_frames_are_refused() {
+        let mut bytes = ((MAX_FRAME + 1) as u32).to_le_bytes().to_vec();
+        bytes.extend_from_slice(&[0; 16]);
+        let err = read_frame_sync(&mut std::io::Cursor::new(bytes)).unwrap_err();
+        assert_eq!(err.kind(), std::io::ErrorKind::InvalidData);
+    }
+}

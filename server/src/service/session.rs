@@ -1,0 +1,408 @@
+//! One Control stream: its configuration, the controller pinned to a
+//! worker, and the newest-observation-wins loop.
+//!
+//! A reader task takes each message off the stream as it arrives: an
+//! observation is checked, turned into a model state with
+//! [`freepush_model::Model::estimate`] (rates from its twist, else by finite
+//! difference with the previous *received* observation, so skipping one does
+//! not coarsen the rates), and put in the single pending slot, replacing
+//! (and counting as dropped) one that was still waiting. The processing loop
+//! takes the pending observation, answers it (CONTACT_LOST / goal reached
+//! without a solve, else one controller step on the worker) and sends the
+//! reply; only then does it look at the slot again. So a slow solve never
+//! builds a queue, and neither does a client that reads replies slowly.
+
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use freepush_model::{ContactEstimate, Model, Observation};
+use freepush_proto::v1 as pb;
+use tokio::sync::{mpsc, watch, Notify};
+use tonic::{Status, Streaming};
+
+use super::convert::{self, SessionSetup};
+use super::pool::{lock, Pin};
+use super::protocol::{self as wire, request, response};
+use super::stats::StepRecord;
+use super::Shared as Ctx;
+
+static NEXT_SESSION: AtomicU64 = AtomicU64::new(1);
+
+pub type ReplyTx = mpsc::Sender<Result<pb::ControlReply, Status>>;
+
+/// Holds one of the `max-sessions` places while the stream lives.
+pub struct SessionPermit(pub Arc<Ctx>);
+
+impl Drop for SessionPermit {
+    fn drop(&mut self) {
+        self.0.active_streams.fetch_sub(1, Ordering::SeqCst);
+    }
+}
+
+struct Pending {
+    seq: u64,
+    received: Instant,
+    observation: Observation,
+    estimate: ContactEstimate,
+}
+
+#[derive(Default)]
+struct Slot {
+    pending: Option<Pending>,
+    goal: [f64; 3],
+    dropped: u64,
+    closed: bool,
+    error: Option<Status>,
+}
+
+struct Inbox {
+    slot: Mutex<Slot>,
+    notify: Notify,
+}
+
+impl Inbox {
+    fn fail(&self, status: Status) {
+        lock(&self.slot).error.get_or_insert(status);
+        self.notify.notify_one();
+    }
+    fn close(&self) {
+        lock(&self.slot).closed = true;
+        self.notify.notify_one();
+    }
+}
+
+enum Next {
+    Observation(Box<Pending>, [f64; 3]),
+    End,
+    Fail(Status),
+}
+
+/// Runs a Control stream to its end; every outcome goes into `out`.
+pub async fn run(
+    ctx: Arc<Ctx>,
+    mut inbound: Streaming<pb::ControlRequest>,
+    out: ReplyTx,
+    permit: SessionPermit,
+) {
+    let mut abort = ctx.abort_sessions.subscribe();
+    let first = tokio::select! {
+        m = inbound.message() => m,
+        _ = aborted(&mut abort) => {
+            let _ = out.send(Err(Status::unavailable("the server is shutting down"))).await;
+            return;
+        }
+    };
+    let setup = match first {
+        Ok(Some(pb::ControlRequest {
+            msg: Some(pb::control_request::Msg::Config(c)),
+        })) => match SessionSetup::from_proto(&c, &ctx.defaults) {
+            Ok(s) => s,
+            Err(e) => {
+                tracing::info!(error = %e, "session refused: invalid config");
+                let _ = out.send(Err(e.into())).await;
+                return;
+            }
+        },
+        Ok(Some(pb::ControlRequest { msg: Some(other) })) => {
+            let what = match other {
+                pb::control_request::Msg::Observation(_) => "an observation",
+                pb::control_request::Msg::Goal(_) => "a goal",
+                pb::control_request::Msg::Config(_) => unreachable!(),
+            };
+            let _ = out
+                .send(Err(Status::failed_precondition(format!(
+                    "the first message of a Control stream must be a config, got {what}"
+                ))))
+                .await;
+            return;
+        }
+        Ok(Some(pb::ControlRequest { msg: None })) => {
+            let _ = out
+                .send(Err(convert::FieldError::new(
+                    "msg",
+                    "one of config, observation or goal is required",
+                )
+                .into()))
+                .await;
+            return;
+        }
+        // Closed before configuring: nothing to answer.
+        Ok(None) => return,
+        // Broken, e.g. an oversized message: say so (a cancelled client is gone).
+        Err(status) => {
+            if status.code() != tonic::Code::Cancelled {
+                tracing::info!(code = ?status.code(), error = %status.message(), "session refused");
+                let _ = out.send(Err(status)).await;
+            }
+            return;
+        }
+    };
+
+    let id = NEXT_SESSION.fetch_add(1, Ordering::Relaxed);
+    let config = convert::config_to_proto(&setup.config);
+    let mut pin = match ctx.pool.open_session(id, config).await {
+        Ok(p) => p,
+        Err(e) => {
+            tracing::warn!(session = id, error = %e, "session could not be opened on a worker");
+            let _ = out.send(Err(e.into())).await;
+            return;
+        }
+    };
+    ctx.stats.session_opened(id, &setup.name, pin.worker());
+    tracing::info!(
+        session = id,
+        name = %setup.name,
+        worker = pin.worker(),
+        worker_pid = pin.pid,
+        horizon = setup.config.mpc.horizon,
+        deadline_ms = setup.config.mpc.deadline_ms,
+        "session opened"
+    );
+
+    let inbox = Arc::new(Inbox {
+        slot: Mutex::new(Slot {
+            goal: setup.goal.0,
+            ..Slot::default()
+        }),
+        notify: Notify::new(),
+    });
+    let reader = tokio::spawn(read_loop(
+        inbound,
+        inbox.clone(),
+        setup.config.model(),
+        ctx.clone(),
+        id,
+    ));
+
+    let outcome = process_loop(&ctx, &setup, &mut pin, &inbox, &out, &mut abort, id).await;
+    reader.abort();
+    let dropped = lock(&inbox.slot).dropped;
+    match outcome {
+        Ok(replies) => {
+            tracing::info!(session = id, replies, dropped, "session ended");
+        }
+        Err(status) => {
+            tracing::warn!(session = id, dropped, code = ?status.code(), error = %status.message(), "session ended with an error");
+            let _ = out.send(Err(status)).await;
+        }
+    }
+    ctx.stats.session_closed(id);
+    drop(pin);
+    drop(permit);
+}
+
+async fn read_loop(
+    mut inbound: Streaming<pb::ControlRequest>,
+    inbox: Arc<Inbox>,
+    model: Model,
+    ctx: Arc<Ctx>,
+    id: u64,
+) {
+    let mut previous: Option<(Observation, ContactEstimate)> = None;
+    loop {
+        let msg = match inbound.message().await {
+            Ok(Some(m)) => m,
+            Ok(None) => break,
+            Err(status) => {
+                // A transport error or an oversized message: the stream is done.
+                if status.code() != tonic::Code::Cancelled {
+                    inbox.fail(status);
+                }
+                break;
+            }
+        };
+        match msg.msg {
+            Some(pb::control_request::Msg::Observation(o)) => {
+                let received = Instant::now();
+                let checked = match convert::observation(&o) {
+                    Ok(c) => c,
+                    Err(e) => {
+                        inbox.fail(e.into());
+                        return;
+                    }
+                };
+                let estimate =
+                    model.estimate(&checked.observation, previous.as_ref().map(|(o, e)| (o, e)));
+                previous = Some((checked.observation, estimate));
+                let replaced = lock(&inbox.slot)
+                    .pending
+                    .replace(Pending {
+                        seq: checked.seq,
+                        received,
+                        observation: checked.observation,
+                        estimate,
+                    })
+                    .is_some();
+                if replaced {
+                    lock(&inbox.slot).dropped += 1;
+                    ctx.stats.dropped(id);
+                }
+                inbox.notify.notify_one();
+            }
+            Some(pb::control_request::Msg::Goal(g)) => match convert::goal(&g) {
+                Ok(g) => lock(&inbox.slot).goal = g.0,
+                Err(e) => {
+                    inbox.fail(e.into());
+                    return;
+                }
+            },
+            Some(pb::control_request::Msg::Config(_)) => {
+                inbox.fail(Status::failed_precondition(
+                    "this Control stream is already configured; open a new stream for a new config",
+                ));
+                return;
+            }
+            None => {
+                inbox.fail(
+                    convert::FieldError::new(
+                        "msg",
+                        "one of config, observation or goal is required",
+                    )
+                    .into(),
+                );
+                return;
+            }
+        }
+    }
+    inbox.close();
+}
+
+async fn process_loop(
+    ctx: &Ctx,
+    setup: &SessionSetup,
+    pin: &mut Pin,
+    inbox: &Inbox,
+    out: &ReplyTx,
+    abort: &mut watch::Receiver<bool>,
+    id: u64,
+) -> Result<u64, Status> {
+    let mut replies = 0u64;
+    loop {
+        let next = loop {
+            {
+                let mut s = lock(&inbox.slot);
+                if let Some(e) = s.error.take() {
+                    break Next::Fail(e);
+                }
+                if let Some(p) = s.pending.take() {
+                    break Next::Observation(Box::new(p), s.goal);
+                }
+                if s.closed {
+                    break Next::End;
+                }
+            }
+            tokio::select! {
+                _ = inbox.notify.notified() => {}
+                why = pin.worker_died() => break Next::Fail(Status::unavailable(why)),
+                _ = aborted(abort) => {
+                    break Next::Fail(Status::unavailable("the server is shutting down (drain timeout)"))
+                }
+                _ = out.closed() => break Next::End,
+            }
+        };
+        let (p, goal) = match next {
+            Next::Observation(p, goal) => (p, goal),
+            Next::End => return Ok(replies),
+            Next::Fail(e) => return Err(e),
+        };
+        let mut reply = answer(ctx, setup, pin, &p, goal, id).await?;
+        reply.dropped_observations = lock(&inbox.slot).dropped;
+        let server_time = p.received.elapsed();
+        reply.server_time_us = micros(server_time);
+        if let Some(record) = reply_record(&reply, server_time) {
+            ctx.stats.step(Some(id), &record);
+        }
+        if out.send(Ok(reply)).await.is_err() {
+            return Ok(replies); // the client went away
+        }
+        replies += 1;
+    }
+}
+
+/// Resolves once the drain timeout has passed.
+async fn aborted(abort: &mut watch::Receiver<bool>) {
+    let _ = abort.wait_for(|a| *a).await;
+}
+
+fn micros(d: Duration) -> u64 {
+    u64::try_from(d.as_micros()).unwrap_or(u64::MAX)
+}
+
+/// The stats record of a reply that ran the solver (its transport overhead
+/// was recorded with the call).
+fn reply_record(reply: &pb::ControlReply, server_time: Duration) -> Option<StepRecord> {
+    if reply.contact_lost || reply.goal_reached {
+        return None;
+    }
+    Some(StepRecord {
+        failed: reply.source != pb::CommandSource::Plan as i32,
+        deadline_missed: reply.deadline_missed,
+        solve_time: Duration::from_micros(reply.solve_time_us),
+        server_time,
+    })
+}
+
+async fn answer(
+    ctx: &Ctx,
+    setup: &SessionSetup,
+    pin: &Pin,
+    p: &Pending,
+    goal: [f64; 3],
+    id: u64,
+) -> Result<pb::ControlReply, Status> {
+    let object = p.observation.object;
+    let goal_distance = (object[0] - goal[0]).hypot(object[1] - goal[1]);
+    let separation = p.estimate.separation;
+    let contact_lost = separation.abs() > setup.contact_tolerance;
+    let goal_reached = goal_distance <= setup.goal_tolerance;
+    let mut reply = pb::ControlReply {
+        seq: p.seq,
+        goal_distance,
+        contact_separation: separation,
+        contact_lost,
+        goal_reached,
+        ..Default::default()
+    };
+    if contact_lost || goal_reached {
+        // No solve: stop the robot.
+        reply.source = pb::CommandSource::Stop as i32;
+        reply.status = if contact_lost {
+            ctx.stats.contact_lost();
+            pb::SolveStatus::ContactLost
+        } else {
+            ctx.stats.goal_reached();
+            pb::SolveStatus::Unspecified
+        } as i32;
+        return Ok(reply);
+    }
+    let sent = Instant::now();
+    let result = pin
+        .call(request::Body::Step(wire::Step {
+            session: id,
+            state: p.estimate.state.to_vec(),
+            goal: goal.to_vec(),
+            include_plan: setup.include_plan,
+        }))
+        .await
+        .map_err(Status::from)?;
+    let round_trip = sent.elapsed();
+    let response::Body::Stepped(r) = result else {
+        return Err(Status::internal(format!(
+            "unexpected worker answer to a step: {result:?}"
+        )));
+    };
+    ctx.stats
+        .transport(round_trip.saturating_sub(Duration::from_nanos(r.handle_time_ns)));
+    reply.v = r.v;
+    reply.omega = r.omega;
+    reply.status = r.status;
+    reply.source = r.source;
+    reply.iterations = r.iterations;
+    reply.solve_time_us = r.solve_time_ns / 1000;
+    reply.deadline_missed = r.deadline_missed;
+    reply.push_force = r.push_force;
+    reply.adjusted_fields = r.adjustments.into_iter().map(|a| a.field).collect();
+    reply.plan = r.plan;
+    Ok(reply)
+}

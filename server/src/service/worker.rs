@@ -1,0 +1,239 @@
+//! The solver worker process (`freepush-server worker`): owns the
+//! controllers of the sessions pinned to it and runs their steps one at a
+//! time, answering the front process over stdin/stdout
+//! ([`super::protocol`]). It exits when its stdin closes.
+//!
+//! Ipopt is not thread-safe (the FFI crate serialises solves per process),
+//! so the front runs several of these to use several cores.
+
+use std::collections::HashMap;
+use std::io::{BufReader, BufWriter, Write};
+use std::panic::{catch_unwind, AssertUnwindSafe};
+use std::time::Instant;
+
+use prost::Message;
+
+use super::protocol::{self as wire, request, response, FailureKind};
+use crate::cli::CliError;
+use crate::controller::{Controller, StepOutput};
+use crate::Config;
+
+use super::convert;
+
+/// Env var the front sets to tell a worker its index (for logs).
+pub const WORKER_INDEX_ENV: &str = "FREEPUSH_WORKER_INDEX";
+
+struct Worker {
+    sessions: HashMap<u64, Controller>,
+}
+
+fn failure(kind: FailureKind, message: impl Into<String>) -> wire::Failure {
+    wire::Failure {
+        kind: kind as i32,
+        message: message.into(),
+        field: String::new(),
+    }
+}
+
+/// The configuration of a request, checked again (the front did already).
+fn parse_config(c: &Option<freepush_proto::v1::Config>) -> Result<Config, wire::Failure> {
+    let c = c
+        .as_ref()
+        .ok_or_else(|| failure(FailureKind::Internal, "request without a configuration"))?;
+    convert::config_from_proto(Some(c), &convert::Defaults::default()).map_err(|e| wire::Failure {
+        kind: FailureKind::InvalidArgument as i32,
+        message: e.to_string(),
+        field: e.field.clone(),
+    })
+}
+
+fn vector<const N: usize>(what: &str, v: &[f64]) -> Result<[f64; N], wire::Failure> {
+    <[f64; N]>::try_from(v).map_err(|_| {
+        failure(
+            FailureKind::Internal,
+            format!("{what}: expected {N} values, got {}", v.len()),
+        )
+    })
+}
+
+fn step_result(out: &StepOutput, include_plan: bool) -> wire::StepResult {
+    wire::StepResult {
+        v: out.command.v,
+        omega: out.command.omega,
+        source: convert::command_source(out.source) as i32,
+        status: convert::solve_status(out.status) as i32,
+        iterations: out.iterations,
+        solves: out.solves,
+        solve_time_ns: u64::try_from(out.solve_time.as_nanos()).unwrap_or(u64::MAX),
+        deadline_missed: out.deadline_missed,
+        cost: out.cost,
+        push_force: out.plan.push_force.first().copied().unwrap_or(0.0),
+        adjustments: out
+            .adjustments
+            .iter()
+            .map(|a| wire::Adjustment {
+                field: a.field.to_string(),
+                measured: a.measured,
+                used: a.used,
+            })
+            .collect(),
+        plan: include_plan.then(|| convert::trajectory(&out.plan)),
+        handle_time_ns: 0,
+    }
+}
+
+impl Worker {
+    fn handle(&mut self, body: request::Body) -> Option<response::Body> {
+        match body {
+            request::Body::Ping(p) => Some(response::Body::Pong(p)),
+            request::Body::Close(c) => {
+                self.sessions.remove(&c.session);
+                None
+            }
+            request::Body::Open(o) => Some(self.open(o).unwrap_or_else(response::Body::Error)),
+            request::Body::Step(s) => Some(self.step(s).unwrap_or_else(response::Body::Error)),
+            request::Body::Plan(p) => Some(plan(p).unwrap_or_else(response::Body::Error)),
+        }
+    }
+
+    fn open(&mut self, o: wire::Open) -> Result<response::Body, wire::Failure> {
+        let config = parse_config(&o.config)?;
+        let controller = Controller::new(config).map_err(|e| {
+            failure(
+                FailureKind::Internal,
+                format!("creating the controller: {e}"),
+            )
+        })?;
+        self.sessions.insert(o.session, controller);
+        Ok(response::Body::Opened(wire::Opened {
+            pid: std::process::id(),
+        }))
+    }
+
+    fn step(&mut self, s: wire::Step) -> Result<response::Body, wire::Failure> {
+        let state = vector::<9>("state", &s.state)?;
+        let goal = vector::<3>("goal", &s.goal)?;
+        let controller = self.sessions.get_mut(&s.session).ok_or_else(|| {
+            failure(
+                FailureKind::UnknownSession,
+                format!("session {} is not open on this worker", s.session),
+            )
+        })?;
+        match catch_unwind(AssertUnwindSafe(|| controller.step(&state, goal))) {
+            Ok(Ok(out)) => Ok(response::Body::Stepped(step_result(&out, s.include_plan))),
+            Ok(Err(e)) => Err(failure(FailureKind::Internal, format!("controller: {e}"))),
+            Err(panic) => {
+                // Whatever state the panic left the controller in, it is not
+                // to be trusted again.
+                self.sessions.remove(&s.session);
+                Err(failure(
+                    FailureKind::Internal,
+                    format!("controller panicked: {}", panic_message(&panic)),
+                ))
+            }
+        }
+    }
+}
+
+fn plan(p: wire::PlanCall) -> Result<response::Body, wire::Failure> {
+    let config = parse_config(&p.config)?;
+    let state = vector::<9>("state", &p.state)?;
+    let goal = vector::<3>("goal", &p.goal)?;
+    let mut controller = Controller::new(config).map_err(|e| {
+        failure(
+            FailureKind::Internal,
+            format!("creating the controller: {e}"),
+        )
+    })?;
+    let out = controller
+        .step(&state, goal)
+        .map_err(|e| failure(FailureKind::Internal, format!("controller: {e}")))?;
+    Ok(response::Body::Stepped(step_result(&out, true)))
+}
+
+pub(crate) fn panic_message(p: &(dyn std::any::Any + Send)) -> String {
+    if let Some(s) = p.downcast_ref::<&str>() {
+        (*s).to_string()
+    } else if let Some(s) = p.downcast_ref::<String>() {
+        s.clone()
+    } else {
+        "unknown panic".to_string()
+    }
+}
+
+/// Moves the process's stdout to a new descriptor reserved for the
+/// protocol and points fd 1 at stderr, so that anything native code prints
+/// cannot corrupt the frames.
+#[cfg(unix)]
+fn protocol_output() -> std::io::Result<std::fs::File> {
+    use std::os::fd::FromRawFd;
+    std::io::stdout().flush()?;
+    // SAFETY: plain descriptor calls on the process's own fds 1 and 2.
+    unsafe {
+        let fd = libc::fcntl(1, libc::F_DUPFD_CLOEXEC, 3);
+        if fd < 0 {
+            return Err(std::io::Error::last_os_error());
+        }
+        if libc::dup2(2, 1) < 0 {
+            return Err(std::io::Error::last_os_error());
+        }
+        Ok(std::fs::File::from_raw_fd(fd))
+    }
+}
+
+#[cfg(unix)]
+fn die_with_parent() {
+    #[cfg(target_os = "linux")]
+    // SAFETY: prctl with constant arguments.
+    unsafe {
+        libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGKILL);
+    }
+}
+
+/// `freepush-server worker`.
+pub fn worker_main() -> Result<(), CliError> {
+    super::init_logging_from_env();
+    die_with_parent();
+    let index = std::env::var(WORKER_INDEX_ENV).unwrap_or_else(|_| "?".into());
+    let out = protocol_output().map_err(|e| CliError::Runtime(format!("worker stdout: {e}")))?;
+    let mut out = BufWriter::new(out);
+    let mut input = BufReader::new(std::io::stdin().lock());
+    let mut worker = Worker {
+        sessions: HashMap::new(),
+    };
+    tracing::debug!(worker = %index, pid = std::process::id(), "solver worker started");
+    loop {
+        let body = match wire::read_frame_sync(&mut input) {
+            Ok(Some(b)) => b,
+            Ok(None) => break,
+            Err(e) => return Err(CliError::Runtime(format!("worker stdin: {e}"))),
+        };
+        let started = Instant::now();
+        let req = wire::Request::decode(body.as_slice())
+            .map_err(|e| CliError::Runtime(format!("worker: undecodable request: {e}")))?;
+        let Some(body) = req.body else {
+            continue;
+        };
+        let answer = catch_unwind(AssertUnwindSafe(|| worker.handle(body))).unwrap_or_else(|p| {
+            Some(response::Body::Error(failure(
+                FailureKind::Internal,
+                format!("worker panicked: {}", panic_message(&p)),
+            )))
+        });
+        let Some(mut answer) = answer else {
+            continue;
+        };
+        if let response::Body::Stepped(s) = &mut answer {
+            s.handle_time_ns = u64::try_from(started.elapsed().as_nanos()).unwrap_or(u64::MAX);
+        }
+        let frame = wire::frame(&wire::Response {
+            id: req.id,
+            body: Some(answer),
+        });
+        if out.write_all(&frame).and_then(|()| out.flush()).is_err() {
+            break; // the front is gone
+        }
+    }
+    tracing::debug!(worker = %index, sessions = worker.sessions.len(), "solver worker exiting: stdin closed");
+    Ok(())
+}
