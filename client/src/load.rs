@@ -1,0 +1,251 @@
+//! A load generator (`freepush load`): M simulated robots, each with its
+//! own control stream and embedded plant, sending observations in real
+//! time at a fixed rate (tokio interval, missed ticks skipped) and
+//! applying the latest command they have received, as a robot would. When
+//! a robot's box reaches its goal it gets a new one, so the solver stays
+//! busy for the whole run. The run is bounded by its duration.
+
+use std::collections::BTreeMap;
+use std::time::{Duration, Instant};
+
+use freepush_proto::v1 as pb;
+use serde::Serialize;
+use tokio::time::MissedTickBehavior;
+
+use crate::config::{self, SessionConfigBuilder};
+use crate::latency::Summary;
+use crate::plant::{relative_goal, Plant};
+use crate::Client;
+
+/// What to run.
+#[derive(Debug, Clone)]
+pub struct LoadOptions {
+    pub sessions: usize,
+    /// Observations per second per robot.
+    pub rate_hz: f64,
+    pub duration: Duration,
+    /// Distance of each goal from the box, m (bearings vary per robot).
+    pub goal_distance: f64,
+    pub config: pb::Config,
+}
+
+/// The summary of a load run.
+#[derive(Debug, Clone, Serialize)]
+pub struct LoadReport {
+    pub sessions: usize,
+    pub rate_hz: f64,
+    pub duration_s: f64,
+    pub observations: u64,
+    pub replies: u64,
+    /// Observation sent → its reply received, ms.
+    pub round_trip_ms: Summary,
+    /// Server time (receipt to reply), ms.
+    pub server_ms: Summary,
+    /// Solver time, ms.
+    pub solve_ms: Summary,
+    pub deadline_misses: u64,
+    /// Observations the server skipped because a newer one arrived.
+    pub dropped_observations: u64,
+    /// Observations that got no reply of their own (dropped or in flight at the end).
+    pub unanswered: u64,
+    /// Sessions that ended with an error.
+    pub errors: u64,
+    pub error_messages: Vec<String>,
+    /// Goals reached (each robot gets a new goal after reaching one).
+    pub goals_reached: u64,
+}
+
+#[derive(Default)]
+struct RobotResult {
+    observations: u64,
+    replies: u64,
+    round_trip: Vec<f64>,
+    server: Vec<f64>,
+    solve: Vec<f64>,
+    deadline_misses: u64,
+    dropped: u64,
+    error: Option<String>,
+    goals_reached: u64,
+}
+
+/// Bearing of robot `i`'s `k`-th goal, degrees: spread over ±40°.
+fn bearing(i: usize, k: u64) -> f64 {
+    let golden = 0.618_033_988_75;
+    let u = ((i as f64 + 1.0) * golden + k as f64 * 0.381_966).fract();
+    -40.0 + 80.0 * u
+}
+
+async fn robot(client: Client, i: usize, options: LoadOptions, end: Instant) -> RobotResult {
+    let mut out = RobotResult::default();
+    let model = config::model(&options.config);
+    let period = Duration::from_secs_f64(1.0 / options.rate_hz);
+    let mut plant = Plant::at_origin(model, period.as_secs_f64());
+    let mut goal = relative_goal(&model, &plant.state, options.goal_distance, bearing(i, 0));
+    let tolerance = config::DEFAULT_GOAL_TOLERANCE;
+    let session_config = SessionConfigBuilder::new(goal.x, goal.y)
+        .config(options.config.clone())
+        .session_name(format!("load-{i}"))
+        .build();
+    let session = match client.session(session_config).await {
+        Ok(s) => s,
+        Err(e) => {
+            out.error = Some(e.to_string());
+            return out;
+        }
+    };
+    let (mut tx, mut rx) = session.split();
+    let mut interval = tokio::time::interval(period);
+    interval.set_missed_tick_behavior(MissedTickBehavior::Skip);
+    let mut sent_at: BTreeMap<u64, Instant> = BTreeMap::new();
+    let mut command = (0.0, 0.0);
+    let mut seq = 0u64;
+    let end = tokio::time::Instant::from_std(end);
+    loop {
+        tokio::select! {
+            _ = tokio::time::sleep_until(end) => break,
+            _ = interval.tick() => {
+                if seq > 0 {
+                    plant.step(command.0, command.1);
+                }
+                if plant.distance_to(&goal) <= tolerance {
+                    out.goals_reached += 1;
+                    goal = relative_goal(&model, &plant.state, options.goal_distance, bearing(i, out.goals_reached));
+                    if let Err(e) = tx.set_goal(goal).await {
+                        out.error = Some(e.to_string());
+                        break;
+                    }
+                }
+                sent_at.insert(seq, Instant::now());
+                if let Err(e) = tx.send(plant.observation(seq)).await {
+                    out.error = Some(e.to_string());
+                    break;
+                }
+                out.observations += 1;
+                seq += 1;
+            }
+            reply = rx.next_reply() => match reply {
+                Ok(Some(r)) => {
+                    let now = Instant::now();
+                    if let Some(t) = sent_at.remove(&r.seq) {
+                        out.round_trip.push((now - t).as_secs_f64() * 1e3);
+                    }
+                    // Older observations were skipped by the server.
+                    sent_at = sent_at.split_off(&r.seq);
+                    out.replies += 1;
+                    out.server.push(r.server_time_us as f64 / 1e3);
+                    out.solve.push(r.solve_time_us as f64 / 1e3);
+                    out.deadline_misses += u64::from(r.deadline_missed);
+                    out.dropped = out.dropped.max(r.dropped_observations);
+                    command = (r.v, r.omega);
+                }
+                Ok(None) => {
+                    out.error = Some("the server ended the stream".into());
+                    break;
+                }
+                Err(e) => {
+                    out.error = Some(e.to_string());
+                    break;
+                }
+            }
+        }
+    }
+    // Half-close and collect what is still in flight (briefly).
+    tx.close();
+    if out.error.is_none() {
+        let drain = async {
+            while let Ok(Some(r)) = rx.next_reply().await {
+                if let Some(t) = sent_at.remove(&r.seq) {
+                    out.round_trip.push(t.elapsed().as_secs_f64() * 1e3);
+                }
+                out.replies += 1;
+                out.server.push(r.server_time_us as f64 / 1e3);
+                out.solve.push(r.solve_time_us as f64 / 1e3);
+                out.deadline_misses += u64::from(r.deadline_missed);
+                out.dropped = out.dropped.max(r.dropped_observations);
+            }
+        };
+        let _ = tokio::time::timeout(Duration::from_secs(2), drain).await;
+    }
+    out
+}
+
+/// Runs the load and summarises it.
+pub async fn run(client: &Client, options: LoadOptions) -> LoadReport {
+    let start = Instant::now();
+    let end = start + options.duration;
+    let tasks: Vec<_> = (0..options.sessions)
+        .map(|i| tokio::spawn(robot(client.clone(), i, options.clone(), end)))
+        .collect();
+    let mut results = Vec::new();
+    for t in tasks {
+        results.push(t.await.unwrap_or_else(|e| RobotResult {
+            error: Some(format!("task failed: {e}")),
+            ..Default::default()
+        }));
+    }
+    let all = |f: fn(&RobotResult) -> &Vec<f64>| -> Vec<f64> {
+        results.iter().flat_map(|r| f(r).iter().copied()).collect()
+    };
+    let mut error_messages: Vec<String> = results.iter().filter_map(|r| r.error.clone()).collect();
+    error_messages.sort();
+    error_messages.dedup();
+    let observations: u64 = results.iter().map(|r| r.observations).sum();
+    let replies: u64 = results.iter().map(|r| r.replies).sum();
+    LoadReport {
+        sessions: options.sessions,
+        rate_hz: options.rate_hz,
+        duration_s: start.elapsed().as_secs_f64(),
+        observations,
+        replies,
+        round_trip_ms: Summary::of(&all(|r| &r.round_trip)),
+        server_ms: Summary::of(&all(|r| &r.server)),
+        solve_ms: Summary::of(&all(|r| &r.solve)),
+        deadline_misses: results.iter().map(|r| r.deadline_misses).sum(),
+        dropped_observations: results.iter().map(|r| r.dropped).sum(),
+        unanswered: observations.saturating_sub(replies),
+        errors: results.iter().filter(|r| r.error.is_some()).count() as u64,
+        error_messages,
+        goals_reached: results.iter().map(|r| r.goals_reached).sum(),
+    }
+}
+
+/// Whether `address` points at this machine (`freepush load` refuses others).
+pub fn is_loopback(address: &str) -> bool {
+    let Ok(uri) = address.parse::<tonic::transport::Uri>() else {
+        return false;
+    };
+    match uri.host() {
+        Some("localhost") => true,
+        Some(h) => h
+            .trim_start_matches('[')
+            .trim_end_matches(']')
+            .parse::<std::net::IpAddr>()
+            .is_ok_and(|ip| ip.is_loopback()),
+        None => false,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn loopback_only() {
+        assert!(is_loopback("http://127.0.0.1:50051"));
+        assert!(is_loopback("http://localhost:1"));
+        assert!(is_loopback("http://[::1]:1"));
+        assert!(!is_loopback("http://10.0.0.1:50051"));
+        assert!(!is_loopback("http://example.com:50051"));
+    }
+
+    #[test]
+    fn bearings_vary_and_stay_in_range() {
+        let b: Vec<f64> = (0..8).map(|i| bearing(i, 0)).collect();
+        assert!(b.iter().all(|x| (-40.0..=40.0).contains(x)));
+        let mut s = b.clone();
+        s.sort_by(f64::total_cmp);
+        s.dedup();
+        assert_eq!(s.len(), 8);
+        assert_ne!(bearing(0, 0), bearing(0, 1));
+    }
+}

@@ -1,0 +1,633 @@
+//! `freepush`: the command line of the freepush MPC service.
+//!
+//! - `demo`: a closed-loop push of the embedded plant through the service
+//!   (starts a local `freepush-server` when no `--server` is given);
+//! - `plan`, `simulate`, `stats`: the one-shot RPCs, JSON out;
+//! - `health`: exit 0 iff the server reports SERVING (container HEALTHCHECK);
+//! - `load`: M real-time robots against a local server, latency summary.
+//!
+//! Exit codes: 0 success, 1 failure (goal not reached, not serving, RPC
+//! error), 2 bad flags or input, 130 interrupted.
+
+use std::io::Read;
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::time::Duration;
+
+use clap::{Args, Parser, Subcommand};
+use freepush_client::closed_loop::{self, LoopOptions};
+use freepush_client::config::{self, ConfigJson, SessionConfigBuilder};
+use freepush_client::local_server::{locate_server, LocalServer, LocalServerOptions};
+use freepush_client::plant::{relative_goal, Plant};
+use freepush_client::{connect, json, load, pb, ConnectOptions, Error, ServingStatus};
+use serde::Deserialize;
+
+#[derive(Parser)]
+#[command(
+    name = "freepush",
+    version,
+    about = "Client of the freepush real-time pushing MPC service"
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Args, Clone, Debug)]
+struct Conn {
+    /// Connect timeout per attempt, s.
+    #[arg(long, default_value_t = 5.0, value_parser = positive_f64)]
+    connect_timeout_s: f64,
+    /// Connection retries after the first attempt.
+    #[arg(long)]
+    retries: Option<u32>,
+}
+
+impl Conn {
+    fn options(&self, default_retries: u32) -> ConnectOptions {
+        ConnectOptions {
+            timeout: Duration::from_secs_f64(self.connect_timeout_s),
+            retries: self.retries.unwrap_or(default_retries),
+            ..Default::default()
+        }
+    }
+}
+
+#[derive(Args, Clone, Debug)]
+struct Goal {
+    /// Goal distance from the box's start, m.
+    #[arg(long, default_value_t = 1.5, value_parser = positive_f64)]
+    goal_distance: f64,
+    /// Goal bearing from the box's heading, degrees (positive to the left).
+    #[arg(long, default_value_t = 30.0, allow_negative_numbers = true, value_parser = finite_f64)]
+    goal_bearing_deg: f64,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Push the box to a goal in closed loop through the service.
+    Demo {
+        /// Server address; when absent a local freepush-server is started.
+        #[arg(long, env = "FREEPUSH_SERVER")]
+        server: Option<String>,
+        #[command(flatten)]
+        goal: Goal,
+        /// Write an SVG picture of the push here.
+        #[arg(long)]
+        svg: Option<PathBuf>,
+        /// Simulated time limit, s.
+        #[arg(long, default_value_t = 40.0, value_parser = positive_f64)]
+        time_limit: f64,
+        /// Object distance to the goal that counts as reached, m.
+        #[arg(long, default_value_t = 0.05, value_parser = positive_f64)]
+        tolerance: f64,
+        /// Pace the loop at the control rate (wall clock) instead of lock-step.
+        #[arg(long)]
+        realtime: bool,
+        /// Configuration file (JSON: {"robot", "object", "mpc"}).
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// Only the outcome and the latency summary, no per-second progress.
+        #[arg(long)]
+        quiet: bool,
+        /// Show the local server's log on stderr.
+        #[arg(long)]
+        server_log: bool,
+        #[command(flatten)]
+        conn: Conn,
+    },
+    /// One cold-started solve from rest; prints the reply as JSON.
+    Plan {
+        #[arg(long, env = "FREEPUSH_SERVER", default_value = freepush_client::DEFAULT_ADDRESS)]
+        server: String,
+        #[command(flatten)]
+        goal: Goal,
+        /// Configuration file (JSON).
+        #[arg(long)]
+        config: Option<PathBuf>,
+        #[command(flatten)]
+        conn: Conn,
+    },
+    /// Roll the model forward: JSON {"config", "x0", "u", "dt"} on stdin, {"x"} on stdout.
+    Simulate {
+        #[arg(long, env = "FREEPUSH_SERVER", default_value = freepush_client::DEFAULT_ADDRESS)]
+        server: String,
+        #[command(flatten)]
+        conn: Conn,
+    },
+    /// Print the server's statistics as JSON.
+    Stats {
+        #[arg(long, env = "FREEPUSH_SERVER", default_value = freepush_client::DEFAULT_ADDRESS)]
+        server: String,
+        #[command(flatten)]
+        conn: Conn,
+    },
+    /// Exit 0 iff the server's health check says SERVING.
+    Health {
+        #[arg(long, env = "FREEPUSH_SERVER", default_value = freepush_client::DEFAULT_ADDRESS)]
+        server: String,
+        /// Service to check ("" is the whole server).
+        #[arg(long, default_value = "")]
+        service: String,
+        #[command(flatten)]
+        conn: Conn,
+    },
+    /// Real-time load: M robots, each its own stream and plant (loopback only).
+    Load {
+        #[arg(long, env = "FREEPUSH_SERVER", default_value = freepush_client::DEFAULT_ADDRESS)]
+        server: String,
+        /// Concurrent robots.
+        #[arg(long, default_value_t = 4, value_parser = clap::value_parser!(u32).range(1..=1000))]
+        sessions: u32,
+        /// Observations per second per robot.
+        #[arg(long, default_value_t = 10.0, value_parser = positive_f64)]
+        rate: f64,
+        /// Length of the run, s (at most 3600).
+        #[arg(long, default_value_t = 60.0, value_parser = duration_s)]
+        duration: f64,
+        /// Distance of each robot's goals, m.
+        #[arg(long, default_value_t = 1.5, value_parser = positive_f64)]
+        goal_distance: f64,
+        /// Configuration file (JSON).
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// Print one JSON object instead of text.
+        #[arg(long)]
+        json: bool,
+        #[command(flatten)]
+        conn: Conn,
+    },
+}
+
+fn finite_f64(s: &str) -> Result<f64, String> {
+    let v: f64 = s.parse().map_err(|e| format!("{e}"))?;
+    if v.is_finite() {
+        Ok(v)
+    } else {
+        Err("must be finite".into())
+    }
+}
+
+fn positive_f64(s: &str) -> Result<f64, String> {
+    let v = finite_f64(s)?;
+    if v > 0.0 {
+        Ok(v)
+    } else {
+        Err("must be > 0".into())
+    }
+}
+
+fn duration_s(s: &str) -> Result<f64, String> {
+    let v = positive_f64(s)?;
+    if v <= 3600.0 {
+        Ok(v)
+    } else {
+        Err("must be at most 3600".into())
+    }
+}
+
+/// Why a command failed, with its exit code.
+enum Failure {
+    /// Bad flags or input: 2.
+    Usage(String),
+    /// Anything else: 1.
+    Runtime(String),
+}
+
+impl From<Error> for Failure {
+    fn from(e: Error) -> Self {
+        match e {
+            Error::Input(m) => Failure::Usage(m),
+            Error::InvalidAddress { .. } => Failure::Usage(e.to_string()),
+            // The server refused the input: as bad as a bad flag.
+            Error::Status {
+                code: tonic::Code::InvalidArgument,
+                ..
+            } => Failure::Usage(e.to_string()),
+            other => Failure::Runtime(other.to_string()),
+        }
+    }
+}
+
+fn load_config(path: Option<&PathBuf>) -> Result<pb::Config, Failure> {
+    let Some(path) = path else {
+        return Ok(pb::Config::default());
+    };
+    let text = std::fs::read_to_string(path)
+        .map_err(|e| Failure::Usage(format!("cannot read {}: {e}", path.display())))?;
+    let parsed =
+        ConfigJson::parse(&text).map_err(|e| Failure::Usage(format!("{}: {e}", path.display())))?;
+    Ok(parsed.to_proto()?)
+}
+
+fn print_json(value: &serde_json::Value) -> Result<(), Failure> {
+    use std::io::Write;
+    let mut out = std::io::stdout().lock();
+    match writeln!(out, "{value}").and_then(|()| out.flush()) {
+        Err(e) if e.kind() != std::io::ErrorKind::BrokenPipe => {
+            Err(Failure::Runtime(format!("writing stdout: {e}")))
+        }
+        _ => Ok(()),
+    }
+}
+
+#[allow(clippy::too_many_arguments)]
+async fn demo(
+    address: String,
+    local: bool,
+    goal_args: Goal,
+    svg: Option<PathBuf>,
+    time_limit: f64,
+    tolerance: f64,
+    realtime: bool,
+    config: pb::Config,
+    quiet: bool,
+    conn: Conn,
+) -> Result<bool, Failure> {
+    let client = connect(&address, conn.options(3)).await?;
+    let model = config::model(&config);
+    let dt = config::dt(&config);
+    let mut plant = Plant::at_origin(model, dt);
+    let goal = relative_goal(
+        &model,
+        &plant.state,
+        goal_args.goal_distance,
+        goal_args.goal_bearing_deg,
+    );
+    let start = plant.object_pose();
+    println!(
+        "demo: push the {} x {} m box from ({:.3}, {:.3}) to ({:.3}, {:.3}): {} m at {}°; \
+         server {}{}",
+        model.object.depth,
+        model.object.width,
+        start[0],
+        start[1],
+        goal.x,
+        goal.y,
+        goal_args.goal_distance,
+        goal_args.goal_bearing_deg,
+        client.address(),
+        if local { " (local)" } else { "" }
+    );
+    let session_config = SessionConfigBuilder::new(goal.x, goal.y)
+        .config(config.clone())
+        .goal_tolerance(tolerance)
+        .session_name("freepush demo")
+        .build();
+    let mut session = client.session(session_config).await?;
+    let every = ((1.0 / dt).round() as usize).max(1);
+    let mut k = 0usize;
+    let outcome = closed_loop::run(
+        &mut session,
+        &mut plant,
+        goal,
+        LoopOptions {
+            time_limit,
+            tolerance,
+            realtime,
+            ..Default::default()
+        },
+        |s| {
+            if !quiet && k.is_multiple_of(every) {
+                println!(
+                    "t = {:5.1} s  object ({:6.3}, {:6.3})  to goal {:.3} m  v {:.3} m/s  ω {:+.3} rad/s  {:<16}  solve {:6.1} ms  rtt {:6.1} ms",
+                    s.time,
+                    s.object[0],
+                    s.object[1],
+                    s.goal_distance,
+                    s.reply.v,
+                    s.reply.omega,
+                    s.status(),
+                    s.solve_ms(),
+                    s.round_trip_ms
+                );
+            }
+            k += 1;
+        },
+    )
+    .await?;
+    let _ = session.finish().await;
+    println!(
+        "{}: final error {:.3} m after {:.1} s simulated ({} steps, {:.2} s wall)",
+        if outcome.reached {
+            "REACHED"
+        } else {
+            "NOT REACHED"
+        },
+        outcome.final_error,
+        outcome.sim_time,
+        outcome.steps.len(),
+        outcome.wall_time
+    );
+    println!("round trip: {}", outcome.round_trip().brief());
+    println!("server:     {}", outcome.server().brief());
+    println!("solve:      {}", outcome.solve().brief());
+    println!(
+        "deadline misses {} of {}, dropped observations {}, reconnects {}",
+        outcome.deadline_misses(),
+        outcome.steps.len(),
+        outcome.dropped(),
+        outcome.reconnects
+    );
+    if let Some(path) = svg {
+        let title = format!(
+            "freepush demo: {} m at {}°, {} in {:.1} s (error {:.3} m)",
+            goal_args.goal_distance,
+            goal_args.goal_bearing_deg,
+            if outcome.reached {
+                "reached"
+            } else {
+                "not reached"
+            },
+            outcome.sim_time,
+            outcome.final_error
+        );
+        let text = freepush_client::svg::render(&outcome, &model, tolerance, &title);
+        std::fs::write(&path, text)
+            .map_err(|e| Failure::Runtime(format!("writing {}: {e}", path.display())))?;
+        println!("wrote {}", path.display());
+    }
+    Ok(outcome.reached)
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct SimulateInput {
+    #[serde(default)]
+    config: Option<ConfigJson>,
+    x0: Vec<f64>,
+    u: Vec<[f64; 2]>,
+    dt: Option<f64>,
+}
+
+async fn simulate(server: String, conn: Conn) -> Result<bool, Failure> {
+    let mut text = String::new();
+    std::io::stdin()
+        .read_to_string(&mut text)
+        .map_err(|e| Failure::Runtime(format!("reading stdin: {e}")))?;
+    let input: SimulateInput =
+        serde_json::from_str(&text).map_err(|e| Failure::Usage(format!("invalid input: {e}")))?;
+    let config = match &input.config {
+        Some(c) => c.to_proto()?,
+        None => pb::Config::default(),
+    };
+    let dt = input.dt.unwrap_or_else(|| config::dt(&config));
+    let client = connect(&server, conn.options(3)).await?;
+    let reply = client
+        .simulate(pb::SimulateRequest {
+            config: Some(config),
+            x0: Some(pb::State { values: input.x0 }),
+            controls: input
+                .u
+                .iter()
+                .map(|u| pb::ControlInput { a: u[0], xi: u[1] })
+                .collect(),
+            dt,
+        })
+        .await?;
+    let x: Vec<&Vec<f64>> = reply.states.iter().map(|s| &s.values).collect();
+    print_json(&serde_json::json!({ "x": x }))?;
+    Ok(true)
+}
+
+async fn run(command: Command, local: Option<String>) -> Result<bool, Failure> {
+    match command {
+        Command::Demo {
+            server,
+            goal,
+            svg,
+            time_limit,
+            tolerance,
+            realtime,
+            config,
+            quiet,
+            server_log: _,
+            conn,
+        } => {
+            let config = load_config(config.as_ref())?;
+            let is_local = local.is_some();
+            let address = local.or(server).expect("a server address");
+            demo(
+                address, is_local, goal, svg, time_limit, tolerance, realtime, config, quiet, conn,
+            )
+            .await
+        }
+        Command::Plan {
+            server,
+            goal,
+            config,
+            conn,
+        } => {
+            let config = load_config(config.as_ref())?;
+            let model = config::model(&config);
+            let state = [0.0; freepush_model::NX];
+            let g = relative_goal(&model, &state, goal.goal_distance, goal.goal_bearing_deg);
+            let client = connect(&server, conn.options(3)).await?;
+            let reply = client.plan_from(config, &state, g).await?;
+            print_json(&json::plan_reply(&reply))?;
+            Ok(true)
+        }
+        Command::Simulate { server, conn } => simulate(server, conn).await,
+        Command::Stats { server, conn } => {
+            let client = connect(&server, conn.options(3)).await?;
+            print_json(&json::stats_reply(&client.stats().await?))?;
+            Ok(true)
+        }
+        Command::Health {
+            server,
+            service,
+            conn,
+        } => {
+            let client = connect(&server, conn.options(0)).await?;
+            let status = tokio::time::timeout(
+                Duration::from_secs_f64(conn.connect_timeout_s),
+                client.health(&service),
+            )
+            .await
+            .map_err(|_| Failure::Runtime("health check timed out".into()))??;
+            println!("{}", status.as_str_name());
+            Ok(status == ServingStatus::Serving)
+        }
+        Command::Load {
+            server,
+            sessions,
+            rate,
+            duration,
+            goal_distance,
+            config,
+            json,
+            conn,
+        } => {
+            let address = freepush_client::normalize_address(&server)?;
+            if !load::is_loopback(&address) {
+                return Err(Failure::Usage(format!(
+                    "load runs against a loopback server only, not {address}"
+                )));
+            }
+            let config = load_config(config.as_ref())?;
+            let client = connect(&address, conn.options(3)).await?;
+            let report = load::run(
+                &client,
+                load::LoadOptions {
+                    sessions: sessions as usize,
+                    rate_hz: rate,
+                    duration: Duration::from_secs_f64(duration),
+                    goal_distance,
+                    config,
+                },
+            )
+            .await;
+            if json {
+                let value =
+                    serde_json::to_value(&report).map_err(|e| Failure::Runtime(e.to_string()))?;
+                print_json(&value)?;
+            } else {
+                println!(
+                    "load: {} sessions at {} Hz for {:.1} s against {}",
+                    report.sessions,
+                    report.rate_hz,
+                    report.duration_s,
+                    client.address()
+                );
+                println!(
+                    "observations {}, replies {} (unanswered {}), goals reached {}",
+                    report.observations, report.replies, report.unanswered, report.goals_reached
+                );
+                println!("round trip: {}", report.round_trip_ms.brief());
+                println!("server:     {}", report.server_ms.brief());
+                println!("solve:      {}", report.solve_ms.brief());
+                println!(
+                    "deadline misses {}, dropped observations {}, errors {}",
+                    report.deadline_misses, report.dropped_observations, report.errors
+                );
+                for m in &report.error_messages {
+                    println!("error: {m}");
+                }
+            }
+            Ok(report.errors == 0)
+        }
+    }
+}
+
+/// Parses the flags; a bad flag is one line on stderr and exit code 2.
+fn parse() -> Result<Cli, ExitCode> {
+    use clap::error::ErrorKind;
+    match Cli::try_parse() {
+        Ok(cli) => Ok(cli),
+        Err(e) => match e.kind() {
+            ErrorKind::DisplayHelp | ErrorKind::DisplayVersion => {
+                let _ = e.print();
+                Err(ExitCode::SUCCESS)
+            }
+            ErrorKind::DisplayHelpOnMissingArgumentOrSubcommand => {
+                let _ = e.print();
+                Err(ExitCode::from(2))
+            }
+            _ => {
+                let rendered = e.render().to_string();
+                let first = rendered
+                    .lines()
+                    .find(|l| !l.trim().is_empty())
+                    .unwrap_or("invalid arguments")
+                    .trim()
+                    .trim_start_matches("error: ")
+                    .to_string();
+                eprintln!("error: {first} (see `freepush --help`)");
+                Err(ExitCode::from(2))
+            }
+        },
+    }
+}
+
+fn main() -> ExitCode {
+    let cli = match parse() {
+        Ok(cli) => cli,
+        Err(code) => return code,
+    };
+
+    // `demo` without --server: start a local server first, on the main
+    // thread (it lives as long as the server should; see local_server).
+    let mut local_server = None;
+    if let Command::Demo {
+        server: None,
+        server_log,
+        ..
+    } = &cli.command
+    {
+        let started = locate_server().and_then(|bin| {
+            let mut options = LocalServerOptions::new(bin);
+            options.inherit_stderr = *server_log;
+            LocalServer::start(options)
+        });
+        match started {
+            Ok(s) => local_server = Some(s),
+            Err(e) => {
+                eprintln!("error: {e}");
+                return ExitCode::from(1);
+            }
+        }
+    }
+    let local_address = local_server.as_ref().map(|s| s.address().to_string());
+
+    let runtime = match tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()
+    {
+        Ok(rt) => rt,
+        Err(e) => {
+            eprintln!("error: cannot start the async runtime: {e}");
+            return ExitCode::from(1);
+        }
+    };
+    let result = runtime.block_on(async {
+        tokio::select! {
+            r = run(cli.command, local_address) => Some(r),
+            _ = shutdown_signal() => None,
+        }
+    });
+    drop(runtime);
+    // Stops the local server (SIGTERM, then SIGKILL after the grace period).
+    if let Some(mut server) = local_server.take() {
+        let _ = server.stop();
+    }
+    match result {
+        None => {
+            eprintln!("interrupted");
+            ExitCode::from(130)
+        }
+        Some(Ok(true)) => ExitCode::SUCCESS,
+        Some(Ok(false)) => ExitCode::from(1),
+        Some(Err(Failure::Usage(m))) => {
+            eprintln!("error: {m}");
+            ExitCode::from(2)
+        }
+        Some(Err(Failure::Runtime(m))) => {
+            eprintln!("error: {m}");
+            ExitCode::from(1)
+        }
+    }
+}
+
+/// Ctrl-C or SIGTERM.
+async fn shutdown_signal() {
+    let ctrl_c = tokio::signal::ctrl_c();
+    #[cfg(unix)]
+    {
+        let mut term =
+            match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+                Ok(s) => s,
+                Err(_) => {
+                    let _ = ctrl_c.await;
+                    return;
+                }
+            };
+        tokio::select! {
+            _ = ctrl_c => {}
+            _ = term.recv() => {}
+        }
+    }
+    #[cfg(not(unix))]
+    {
+        let _ = ctrl_c.await;
+    }
+}
