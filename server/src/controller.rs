@@ -79,7 +79,8 @@ pub struct StepOutput {
     pub solves: u32,
     /// Wall-clock time spent in the solver.
     pub solve_time: Duration,
-    /// Whether the step's deadline stopped a solve.
+    /// Whether the deadline cut this step's solves before any produced a
+    /// plan, so the command is a fallback.
     pub deadline_missed: bool,
     /// Objective value of the reported plan.
     pub cost: f64,
@@ -217,15 +218,19 @@ impl Controller {
             None => true,
         };
         if restart {
+            let mut last_solve = Duration::ZERO;
             for turn in self.guess_order(&x0, goal) {
-                if Instant::now() >= deadline {
-                    attempts.deadline_missed = true;
+                let left = deadline.saturating_duration_since(Instant::now());
+                // With a usable plan in hand, start another guess only if a
+                // solve like the last one still fits: a cut solve buys nothing.
+                if left.is_zero() || (attempts.best.is_some() && left < last_solve * 3 / 2) {
                     break;
                 }
                 self.set_guess(turn);
                 let report = self
                     .solver
                     .solve(Start::Primal(&self.guess), Some(deadline))?;
+                last_solve = report.solve_time;
                 attempts.record(&report, self.solver.solution());
             }
             if let Some((_, sol)) = &attempts.best {
@@ -243,7 +248,9 @@ impl Controller {
             iterations: attempts.iterations,
             solves: attempts.solves,
             solve_time,
-            deadline_missed: attempts.deadline_missed,
+            // A miss is a step whose command could not come from a fresh plan
+            // because the deadline cut its solves.
+            deadline_missed: attempts.deadline_hit && attempts.best.is_none(),
             cost: f64::NAN,
             plan: Plan::default(),
             adjustments,
@@ -353,7 +360,7 @@ struct Attempts {
     iterations: u32,
     solves: u32,
     time: Duration,
-    deadline_missed: bool,
+    deadline_hit: bool,
 }
 
 impl Attempts {
@@ -363,7 +370,7 @@ impl Attempts {
         self.time += report.solve_time;
         self.last_status = Some(report.status);
         if report.status == Status::DeadlineReached {
-            self.deadline_missed = true;
+            self.deadline_hit = true;
         }
         let better = match &self.best {
             None => true,
