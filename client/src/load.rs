@@ -94,7 +94,10 @@ async fn robot(client: Client, i: usize, options: LoadOptions, end: Instant) -> 
         }
     };
     let (mut tx, mut rx) = session.split();
-    let mut interval = tokio::time::interval(period);
+    // Independent robots do not tick in step: spread the sessions' phases
+    // evenly over one period instead of sending every observation at once.
+    let phase = period.mul_f64(i as f64 / options.sessions.max(1) as f64);
+    let mut interval = tokio::time::interval_at(tokio::time::Instant::now() + phase, period);
     interval.set_missed_tick_behavior(MissedTickBehavior::Skip);
     let mut sent_at: BTreeMap<u64, Instant> = BTreeMap::new();
     let mut command = (0.0, 0.0);

@@ -7,7 +7,9 @@
 
 use std::time::{Duration, Instant};
 
-use freepush_ipopt::{HessianMode, Options, Solution, SolveReport, Solver, Start, Status};
+use freepush_ipopt::{
+    HessianMode, OptionValue, Options, Solution, SolveReport, Solver, Start, Status,
+};
 use freepush_model::state::{ix, STATE_NAMES};
 use freepush_model::{Control, State, NU, NX};
 
@@ -130,6 +132,15 @@ fn ipopt_options(config: &Config) -> Options {
             HessianStrategy::Exact => HessianMode::Exact,
             HessianStrategy::LimitedMemory => HessianMode::LimitedMemory,
         },
+        // MUMPS redoes its analysis on every re-solve; on this small,
+        // well-scaled KKT system, skipping the MC64 permutation/scaling and
+        // ordering with plain AMD cut the closed-loop benchmark's CPU time by
+        // about a quarter with the same outcomes (BENCHMARKS.md).
+        extra: vec![
+            ("mumps_permuting_scaling".into(), OptionValue::Int(0)),
+            ("mumps_scaling".into(), OptionValue::Int(0)),
+            ("mumps_pivot_order".into(), OptionValue::Int(0)),
+        ],
         ..Options::default()
     }
 }

@@ -64,6 +64,23 @@ pub struct Step {
     pub goal: Vec<f64>,
     #[prost(bool, tag = "4")]
     pub include_plan: bool,
+    /// When the step's budget ends, on the machine-wide monotonic clock
+    /// ([`monotonic_ns`]): the observation's receipt plus `mpc.deadline_ms`,
+    /// so time spent queued for the worker is taken from the solve.
+    #[prost(uint64, tag = "5")]
+    pub deadline_monotonic_ns: u64,
+}
+
+/// `CLOCK_MONOTONIC` in nanoseconds: one clock for the front and the workers
+/// (`std::time::Instant` cannot cross a process boundary).
+pub fn monotonic_ns() -> u64 {
+    let mut ts = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: `ts` is a valid out-pointer; CLOCK_MONOTONIC always exists on Linux.
+    unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut ts) };
+    ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
 }
 
 #[derive(Clone, PartialEq, prost::Message)]
@@ -251,6 +268,7 @@ mod tests {
                 state: vec![0.5; 9],
                 goal: vec![1.0, 2.0, -0.1],
                 include_plan: true,
+                deadline_monotonic_ns: 123_456_789,
             })),
         };
         let bytes = frame(&req);

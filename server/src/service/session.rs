@@ -377,12 +377,17 @@ async fn answer(
         return Ok(reply);
     }
     let sent = Instant::now();
+    let budget = Duration::from_secs_f64(setup.config.mpc.deadline_ms / 1e3);
+    let waited = p.received.elapsed();
+    let deadline_monotonic_ns =
+        wire::monotonic_ns() + budget.saturating_sub(waited).as_nanos() as u64;
     let result = pin
         .call(request::Body::Step(wire::Step {
             session: id,
             state: p.estimate.state.to_vec(),
             goal: goal.to_vec(),
             include_plan: setup.include_plan,
+            deadline_monotonic_ns,
         }))
         .await
         .map_err(Status::from)?;

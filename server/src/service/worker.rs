@@ -119,6 +119,16 @@ impl Worker {
                 format!("session {} is not open on this worker", s.session),
             )
         })?;
+        if s.deadline_monotonic_ns > 0 {
+            // What is left of the budget after the queue; a step that is
+            // already late still gets a sliver, so it answers at once with a
+            // fallback instead of adding to the delay.
+            let left_ns = s.deadline_monotonic_ns.saturating_sub(wire::monotonic_ns());
+            let left_ms = (left_ns as f64 / 1e6).max(MIN_STEP_BUDGET_MS);
+            controller
+                .set_deadline_ms(left_ms)
+                .map_err(|e| failure(FailureKind::Internal, format!("deadline: {e}")))?;
+        }
         match catch_unwind(AssertUnwindSafe(|| controller.step(&state, goal))) {
             Ok(Ok(out)) => Ok(response::Body::Stepped(step_result(&out, s.include_plan))),
             Ok(Err(e)) => Err(failure(FailureKind::Internal, format!("controller: {e}"))),
@@ -134,6 +144,9 @@ impl Worker {
         }
     }
 }
+
+/// Budget given to a step whose deadline passed while it was queued, ms.
+const MIN_STEP_BUDGET_MS: f64 = 0.5;
 
 fn plan(p: wire::PlanCall) -> Result<response::Body, wire::Failure> {
     let config = parse_config(&p.config)?;
