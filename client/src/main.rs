@@ -72,9 +72,12 @@ enum Command {
         server: Option<String>,
         #[command(flatten)]
         goal: Goal,
-        /// Write an SVG picture of the push here.
+        /// Write an SVG picture of the push (trajectories, commands) here.
+        #[arg(long, default_value = "freepush-demo.svg")]
+        svg: PathBuf,
+        /// Do not write the SVG picture.
         #[arg(long)]
-        svg: Option<PathBuf>,
+        no_svg: bool,
         /// Simulated time limit, s.
         #[arg(long, default_value_t = 40.0, value_parser = positive_f64)]
         time_limit: f64,
@@ -396,6 +399,7 @@ async fn run(command: Command, local: Option<String>) -> Result<bool, Failure> {
             server,
             goal,
             svg,
+            no_svg,
             time_limit,
             tolerance,
             realtime,
@@ -404,6 +408,7 @@ async fn run(command: Command, local: Option<String>) -> Result<bool, Failure> {
             server_log: _,
             conn,
         } => {
+            let svg = (!no_svg).then_some(svg);
             let config = load_config(config.as_ref())?;
             let is_local = local.is_some();
             let address = local.or(server).expect("a server address");
