@@ -1,0 +1,145 @@
+# freepush: the gRPC MPC server. Replicas share no state (each robot stream
+# keeps its own warm start in the pod that serves it), so scale with
+# `replicas` or an autoscaler; see README.md beside this file.
+apiVersion: apps/v1
+kind: Deployment
+metadata:
+  name: freepush
+  labels:
+    app.kubernetes.io/name: freepush
+    app.kubernetes.io/component: mpc-server
+spec:
+  replicas: 2
+  revisionHistoryLimit: 5
+  selector:
+    matchLabels:
+      app.kubernetes.io/name: freepush
+  strategy:
+    type: RollingUpdate
+    rollingUpdate:
+      # Start the new pod before stopping an old one: robots on a stopped pod
+      # reconnect and need somewhere to go.
+      maxSurge: 1
+      maxUnavailable: 0
+  template:
+    metadata:
+      labels:
+        app.kubernetes.io/name: freepush
+        app.kubernetes.io/component: mpc-server
+      annotations:
+        prometheus.io/scrape: "true"
+        prometheus.io/port: "9090"
+        prometheus.io/path: /metrics
+    spec:
+      # Streams are drained on SIGTERM; the preStop sleep lets endpoints and
+      # balancers drop the pod first so no new stream lands on it.
+      terminationGracePeriodSeconds: 30
+      automountServiceAccountToken: false
+      securityContext:
+        runAsNonRoot: true
+        runAsUser: 10001
+        runAsGroup: 10001
+        seccompProfile:
+          type: RuntimeDefault
+      topologySpreadConstraints:
+        - maxSkew: 1
+          topologyKey: kubernetes.io/hostname
+          whenUnsatisfiable: ScheduleAnyway
+          labelSelector:
+            matchLabels:
+              app.kubernetes.io/name: freepush
+      containers:
+        - name: freepush
+          # Replace with your registry's copy of `docker build -f docker/Dockerfile -t freepush .`
+          image: freepush:latest
+          imagePullPolicy: IfNotPresent
+          args: ["serve"]
+          env:
+            - name: FREEPUSH_LISTEN
+              value: "0.0.0.0:50051"
+            - name: FREEPUSH_METRICS_LISTEN
+              value: "0.0.0.0:9090"
+            - name: FREEPUSH_LOG
+              value: info
+            - name: FREEPUSH_LOG_FORMAT
+              value: json
+            # One solver worker per requested CPU (rounded up), not one per
+            # core of the node, which is what the server would otherwise see.
+            - name: FREEPUSH_WORKERS
+              valueFrom:
+                resourceFieldRef:
+                  containerName: freepush
+                  resource: requests.cpu
+                  divisor: "1"
+            # Cap on concurrent robot streams per pod (the server's default
+            # is 64); streams past it are refused with RESOURCE_EXHAUSTED.
+            # - name: FREEPUSH_MAX_SESSIONS
+            #   value: "16"
+            # Streams get this long to finish after SIGTERM; keep 5 s preStop
+            # + this below terminationGracePeriodSeconds.
+            - name: FREEPUSH_DRAIN_TIMEOUT_S
+              value: "10"
+          ports:
+            - name: grpc
+              containerPort: 50051
+              protocol: TCP
+            - name: metrics
+              containerPort: 9090
+              protocol: TCP
+          # Native gRPC probes (Kubernetes >= 1.27, beta since 1.24) call the
+          # standard grpc.health.v1.Health/Check of the server.
+          startupProbe:
+            grpc:
+              port: 50051
+            periodSeconds: 2
+            failureThreshold: 30
+          readinessProbe:
+            grpc:
+              port: 50051
+            periodSeconds: 5
+            timeoutSeconds: 2
+            failureThreshold: 2
+          livenessProbe:
+            grpc:
+              port: 50051
+            periodSeconds: 10
+            timeoutSeconds: 3
+            failureThreshold: 3
+          lifecycle:
+            preStop:
+              exec:
+                command: ["sleep", "5"]
+          # Sizing: see README.md ("Resources") and BENCHMARKS.md. No CPU
+          # limit on purpose: CFS throttling would cost solves their deadline.
+          resources:
+            requests:
+              cpu: "1"
+              memory: 256Mi
+            limits:
+              memory: 512Mi
+          securityContext:
+            allowPrivilegeEscalation: false
+            readOnlyRootFilesystem: true
+            capabilities:
+              drop: ["ALL"]
+          volumeMounts:
+            - name: tmp
+              mountPath: /tmp
+      volumes:
+        - name: tmp
+          emptyDir:
+            medium: Memory
+            sizeLimit: 16Mi
+---
+# Keep at least one pod through voluntary disruptions (node drains).
+apiVersion: policy/v1
+kind: PodDisruptionBudget
+metadata:
+  name: freepush
+  labels:
+    app.kubernetes.io/name: freepush
+spec:
+  maxUnavailable: 1
+  selector:
+    matchLabels:
+      app.kubernetes.io/name: freepush
