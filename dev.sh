@@ -67,10 +67,15 @@ case "$cmd" in
     log "cargo clippy"
     cargo clippy --workspace --all-targets -- -D warnings
     build_release
-    log "cargo test (release)"
-    cargo test --release --workspace
     log "container image: docker/verify.sh"
     bash docker/verify.sh
+    log "cargo test (release)"
+    log_file=$(mktemp)
+    trap 'rm -f "$log_file"' EXIT
+    cargo test --release --workspace 2>&1 | tee "$log_file"
+    # One closing line for the whole suite, summed over every test binary.
+    awk '/^test result:/ { for (i = 1; i <= NF; i++) { if ($(i+1) ~ /^passed/) p += $i; if ($(i+1) ~ /^failed/) f += $i; if ($(i+1) ~ /^ignored/) s += $i } }
+         END { printf "suite: %d passed, %d failed, %d skipped\n", p, f, s; exit (p == 0 || f > 0) }' "$log_file"
     ;;
   bench)
     ensure_apt; ensure_rust; build_release

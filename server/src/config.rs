@@ -35,7 +35,10 @@ pub struct MpcSettings {
     /// Control weight diag(R) on `[a, ξ]`. Default `[1e-3, 1e-3]`.
     pub r: [f64; 2],
     /// Weight of the object's squared distance to the goal at every
-    /// interval (a stage cost). Default 0 (terminal cost only, as the paper).
+    /// interval (a stage cost). Default 0.001: with the terminal cost alone
+    /// the plan only has to arrive by the horizon's end and the robot
+    /// creeps in; this small pull halves the time to the goal, while 0.005
+    /// and more make greedy plans that stall (BENCHMARKS.md).
     pub stage_position_weight: f64,
     /// Bound on |φ|, the object's yaw relative to the robot, degrees.
     /// Default 60. Range (0, 90).
@@ -68,7 +71,7 @@ impl Default for MpcSettings {
             substeps: 1,
             q: [1.0, 1.0, 0.0],
             r: [1e-3, 1e-3],
-            stage_position_weight: 0.0,
+            stage_position_weight: 1e-3,
             phi_max_deg: 60.0,
             d_margin: 0.02,
             min_push_force: None,

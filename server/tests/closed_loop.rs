@@ -53,3 +53,38 @@ fn reference_scenarios_reach_their_goals_with_the_other_hessian() {
     };
     run_all(config);
 }
+
+#[test]
+fn pushes_reach_their_goals_when_the_plant_differs_from_the_model() {
+    // The controller believes the paper's box; the real one has its mass
+    // towards the ends (1.5x the uniform inertia), more friction, and a
+    // friction law three times as steep. (Mass alone would change nothing
+    // of the motion: q̈ is invariant to scaling m and I together.)
+    let config = Config::default();
+    let mut truth = config.object;
+    truth.inertia = Some(1.5 * config.object.inertia());
+    truth.mu = 0.6;
+    truth.friction_steepness = 3.0;
+    let model = config.model();
+    let plant = Plant::new(freepush_model::Model::new(config.robot, truth));
+    let mut controller = Controller::new(config).expect("controller");
+    for scenario in Scenario::reference(&model).into_iter().take(3) {
+        let out = run(
+            &mut controller,
+            &plant,
+            &scenario,
+            RunLimits::default(),
+            |_, _| {},
+        )
+        .unwrap();
+        eprintln!(
+            "mismatch {:28} reached={} error={:.3} m t={:.1} s",
+            out.name, out.reached, out.final_error, out.sim_time
+        );
+        assert!(
+            out.reached,
+            "{} not reached: error {}",
+            out.name, out.final_error
+        );
+    }
+}
