@@ -110,6 +110,9 @@ pub struct Controller {
     guess: Vec<f64>,
     /// Steps left before restarts are tried again on a parked plan.
     restart_cooldown: usize,
+    /// Steps answered by [`Controller::skip`] since the warm source was
+    /// stored: the warm start must move that many more intervals.
+    skipped: usize,
 }
 
 /// Errors that make a controller unusable (not solver outcomes, which are
@@ -159,6 +162,7 @@ impl Controller {
             warm: Solution::default(),
             guess: vec![0.0; n],
             restart_cooldown: 0,
+            skipped: 0,
         })
     }
 
@@ -178,6 +182,7 @@ impl Controller {
         self.warm_source = None;
         self.fallback = None;
         self.restart_cooldown = 0;
+        self.skipped = 0;
     }
 
     /// Clamps the measured state into the OCP's bounds.
@@ -215,6 +220,10 @@ impl Controller {
 
         if let Some(source) = &self.warm_source {
             shift_solution(self.solver.problem(), source, &mut self.warm);
+            for _ in 0..std::mem::take(&mut self.skipped) {
+                let once = self.warm.clone();
+                shift_solution(self.solver.problem(), &once, &mut self.warm);
+            }
             let report = self.solver.solve(Start::Warm(&self.warm), Some(deadline))?;
             attempts.record(&report, self.solver.solution());
         }
@@ -282,21 +291,51 @@ impl Controller {
             if let Some(partial) = attempts.partial {
                 self.warm_source = Some(partial);
             }
-            if let Some(fb) = &mut self.fallback {
-                fb.age += 1;
-                if let Some(next) = fb.plan.states.get(fb.age + 1) {
-                    out.command = Command {
-                        v: next[ix::V],
-                        omega: next[ix::OMEGA],
-                    };
-                    out.source = CommandSource::PreviousPlan;
-                    out.plan = fb.plan.clone();
-                } else {
-                    self.fallback = None;
-                }
-            }
+            self.fall_back(&mut out);
         }
         Ok(out)
+    }
+
+    /// Answers a step without solving, for a step whose budget was used up
+    /// before it started (queued behind other work): the previous plan's
+    /// next step, or a stop. A cut solve would only degrade the warm start;
+    /// skipping keeps it, and the next solve shifts it by the skipped steps.
+    pub fn skip(&mut self, state: &State) -> StepOutput {
+        let (_, adjustments) = self.adjust(state);
+        let mut out = StepOutput {
+            command: Command::default(),
+            source: CommandSource::Stop,
+            status: Status::DeadlineReached,
+            iterations: 0,
+            solves: 0,
+            solve_time: Duration::ZERO,
+            deadline_missed: true,
+            cost: f64::NAN,
+            plan: Plan::default(),
+            adjustments,
+        };
+        if self.warm_source.is_some() {
+            self.skipped += 1;
+        }
+        self.fall_back(&mut out);
+        out
+    }
+
+    /// The previous plan's next step, or a stop when it is used up.
+    fn fall_back(&mut self, out: &mut StepOutput) {
+        if let Some(fb) = &mut self.fallback {
+            fb.age += 1;
+            if let Some(next) = fb.plan.states.get(fb.age + 1) {
+                out.command = Command {
+                    v: next[ix::V],
+                    omega: next[ix::OMEGA],
+                };
+                out.source = CommandSource::PreviousPlan;
+                out.plan = fb.plan.clone();
+            } else {
+                self.fallback = None;
+            }
+        }
     }
 
     /// Whether a plan leaves the object nearly where it is although the

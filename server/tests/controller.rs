@@ -96,3 +96,26 @@ fn a_goal_off_the_pushing_axis_gets_the_robot_moving() {
     let moved = (end[0] - p[0]).hypot(end[1] - p[1]);
     assert!(moved > 0.1, "planned object motion {moved} m");
 }
+
+#[test]
+fn skipped_steps_replay_the_plan_and_keep_the_warm_start_aligned() {
+    let mut ctl = Controller::new(config()).unwrap();
+    let first = ctl.step(&START, GOAL).unwrap();
+    // Two steps are answered without solving (their budget was used up in
+    // a queue); the robot follows the replayed plan meanwhile.
+    for age in 1..=2 {
+        let out = ctl.skip(&first.plan.states[age]);
+        assert_eq!(out.source, CommandSource::PreviousPlan);
+        assert!(out.deadline_missed);
+        assert_eq!(out.solves, 0);
+        let expect = first.plan.states[age + 1];
+        assert_eq!((out.command.v, out.command.omega), (expect[3], expect[4]));
+    }
+    // Three intervals after the plan was made, the warm start is shifted by
+    // three and needs only a few iterations.
+    let out = ctl.step(&first.plan.states[3], GOAL).unwrap();
+    assert_eq!(out.source, CommandSource::Plan);
+    assert_eq!(out.solves, 1);
+    // (3 here; without the extra shifts the misaligned start needs 5.)
+    assert!(out.iterations <= 4, "{} iterations", out.iterations);
+}

@@ -119,15 +119,23 @@ impl Worker {
                 format!("session {} is not open on this worker", s.session),
             )
         })?;
+        let mut late = false;
         if s.deadline_monotonic_ns > 0 {
-            // What is left of the budget after the queue; a step that is
-            // already late still gets a sliver, so it answers at once with a
-            // fallback instead of adding to the delay.
+            // What is left of the budget after the queue. A step that is
+            // already (nearly) late answers at once with the fallback instead
+            // of adding to the delay and degrading the warm start.
             let left_ns = s.deadline_monotonic_ns.saturating_sub(wire::monotonic_ns());
-            let left_ms = (left_ns as f64 / 1e6).max(MIN_STEP_BUDGET_MS);
-            controller
-                .set_deadline_ms(left_ms)
-                .map_err(|e| failure(FailureKind::Internal, format!("deadline: {e}")))?;
+            let left_ms = left_ns as f64 / 1e6;
+            late = left_ms < MIN_STEP_BUDGET_MS;
+            if !late {
+                controller
+                    .set_deadline_ms(left_ms)
+                    .map_err(|e| failure(FailureKind::Internal, format!("deadline: {e}")))?;
+            }
+        }
+        if late {
+            let out = controller.skip(&state);
+            return Ok(response::Body::Stepped(step_result(&out, s.include_plan)));
         }
         match catch_unwind(AssertUnwindSafe(|| controller.step(&state, goal))) {
             Ok(Ok(out)) => Ok(response::Body::Stepped(step_result(&out, s.include_plan))),
@@ -145,8 +153,9 @@ impl Worker {
     }
 }
 
-/// Budget given to a step whose deadline passed while it was queued, ms.
-const MIN_STEP_BUDGET_MS: f64 = 0.5;
+/// Below this much budget left, a step is answered without solving, ms
+/// (a warm solve needs a few).
+const MIN_STEP_BUDGET_MS: f64 = 2.0;
 
 fn plan(p: wire::PlanCall) -> Result<response::Body, wire::Failure> {
     let config = parse_config(&p.config)?;
