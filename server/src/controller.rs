@@ -26,6 +26,12 @@ const STUCK_DISTANCE: f64 = 0.05;
 /// so that a goal the MPC cannot reach does not cost a full deadline on
 /// every step.
 const RESTART_COOLDOWN: usize = 10;
+/// A goal that moves farther than this, m, starts the next step from the
+/// rolled-out guesses instead of the warm start: the previous solution
+/// and its multipliers belong to the old goal, and from them Ipopt took
+/// 3-5 deadline-cut steps (~100 iterations) to converge, against 12-20
+/// iterations from a fresh guess (BENCHMARKS.md).
+const GOAL_CHANGE: f64 = 0.05;
 
 /// A velocity command for the robot.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
@@ -113,6 +119,8 @@ pub struct Controller {
     /// Steps answered by [`Controller::skip`] since the warm source was
     /// stored: the warm start must move that many more intervals.
     skipped: usize,
+    /// The goal of the last step.
+    goal: Option<[f64; 3]>,
 }
 
 /// Errors that make a controller unusable (not solver outcomes, which are
@@ -163,6 +171,7 @@ impl Controller {
             guess: vec![0.0; n],
             restart_cooldown: 0,
             skipped: 0,
+            goal: None,
         })
     }
 
@@ -183,6 +192,7 @@ impl Controller {
         self.fallback = None;
         self.restart_cooldown = 0;
         self.skipped = 0;
+        self.goal = None;
     }
 
     /// Clamps the measured state into the OCP's bounds.
@@ -217,6 +227,12 @@ impl Controller {
             p.set_goal(goal);
         }
         let mut attempts = Attempts::default();
+        if let Some(g) = self.goal.replace(goal) {
+            if (g[0] - goal[0]).hypot(g[1] - goal[1]) > GOAL_CHANGE {
+                self.warm_source = None;
+                self.skipped = 0;
+            }
+        }
 
         if let Some(source) = &self.warm_source {
             shift_solution(self.solver.problem(), source, &mut self.warm);

@@ -119,3 +119,24 @@ fn skipped_steps_replay_the_plan_and_keep_the_warm_start_aligned() {
     // (3 here; without the extra shifts the misaligned start needs 5.)
     assert!(out.iterations <= 4, "{} iterations", out.iterations);
 }
+
+#[test]
+fn a_moved_goal_restarts_from_fresh_guesses() {
+    let mut ctl = Controller::new(config()).unwrap();
+    let first = ctl.step(&START, GOAL).unwrap();
+    let x = first.plan.states[1];
+    assert_eq!(
+        ctl.step(&x, GOAL).unwrap().solves,
+        1,
+        "same goal: warm start"
+    );
+    // The old solution belongs to the old goal: the controller drops it and
+    // solves from the rolled-out guesses (all three, given the time).
+    let moved = [GOAL[0] - 0.5, GOAL[1] + 1.0, 0.0];
+    let out = ctl.step(&first.plan.states[2], moved).unwrap();
+    assert_eq!(out.solves, 3);
+    assert_eq!(out.source, CommandSource::Plan);
+    // A goal nudged by less than 5 cm keeps the warm start.
+    let nudged = [moved[0] + 0.01, moved[1], 0.0];
+    assert_eq!(ctl.step(&out.plan.states[1], nudged).unwrap().solves, 1);
+}
