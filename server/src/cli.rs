@@ -261,13 +261,18 @@ fn ms(d: Duration) -> f64 {
 }
 
 pub fn report_of(out: &RunOutcome) -> ScenarioReport {
-    let mut warm: Vec<f64> = out.steps.iter().skip(1).map(|s| ms(s.solve_time)).collect();
+    let mut warm: Vec<f64> = out
+        .steps
+        .iter()
+        .skip(1)
+        .map(|s| ms(s.output.solve_time))
+        .collect();
     warm.sort_by(f64::total_cmp);
     let mut iters: Vec<f64> = out
         .steps
         .iter()
         .skip(1)
-        .map(|s| s.iterations as f64)
+        .map(|s| s.output.iterations as f64)
         .collect();
     iters.sort_by(f64::total_cmp);
     ScenarioReport {
@@ -276,12 +281,16 @@ pub fn report_of(out: &RunOutcome) -> ScenarioReport {
         final_error_m: out.final_error,
         sim_time_s: out.sim_time,
         solves: out.steps.len(),
-        ipopt_solves: out.steps.iter().map(|s| s.solves as u64).sum(),
-        deadline_misses: out.steps.iter().filter(|s| s.deadline_missed).count(),
+        ipopt_solves: out.steps.iter().map(|s| s.output.solves as u64).sum(),
+        deadline_misses: out
+            .steps
+            .iter()
+            .filter(|s| s.output.deadline_missed)
+            .count(),
         fallbacks: out
             .steps
             .iter()
-            .filter(|s| s.source != crate::CommandSource::Plan)
+            .filter(|s| s.output.source != crate::CommandSource::Plan)
             .count(),
         solve_ms: Latency {
             p50: percentile(&warm, 50.0),
@@ -296,7 +305,7 @@ pub fn report_of(out: &RunOutcome) -> ScenarioReport {
         cold_solve_ms: out
             .steps
             .first()
-            .map(|s| ms(s.solve_time))
+            .map(|s| ms(s.output.solve_time))
             .unwrap_or(f64::NAN),
     }
 }
@@ -436,11 +445,11 @@ pub fn demo(config: Config, scenario: &str) -> Result<bool, CliError> {
                 r.object[0],
                 r.object[1],
                 error,
-                r.command.v,
-                r.command.omega,
-                r.push_force,
-                status_name(r.status),
-                ms(r.solve_time)
+                r.output.command.v,
+                r.output.command.omega,
+                r.push_force(),
+                status_name(r.output.status),
+                ms(r.output.solve_time)
             );
         }
     })

@@ -3,12 +3,9 @@
 //! a [`Controller`] against it, and the reference scenarios of the paper's
 //! test setup.
 
-use std::time::Duration;
-
 use freepush_model::{Model, State};
 
-use crate::controller::{Command, CommandSource, Controller, ControllerError};
-use crate::Status;
+use crate::controller::{Command, Controller, ControllerError, StepOutput};
 
 /// The simulated world: integrates the plant model with RK4 substeps while
 /// the robot's velocity loop tracks each command over one period.
@@ -89,20 +86,26 @@ impl Default for RunLimits {
     }
 }
 
-/// One control period of a run.
+/// One control period of a run: the plant's state and what the
+/// controller answered.
 #[derive(Debug, Clone)]
 pub struct StepRecord {
     pub time: f64,
     pub state: State,
     pub object: [f64; 3],
-    pub command: Command,
-    pub source: CommandSource,
-    pub status: Status,
-    pub iterations: u32,
-    pub solves: u32,
-    pub solve_time: Duration,
-    pub deadline_missed: bool,
-    pub push_force: f64,
+    pub output: StepOutput,
+}
+
+impl StepRecord {
+    /// The planned push force of the first interval, N (NaN without a plan).
+    pub fn push_force(&self) -> f64 {
+        self.output
+            .plan
+            .push_force
+            .first()
+            .copied()
+            .unwrap_or(f64::NAN)
+    }
 }
 
 /// The result of a closed-loop run.
@@ -136,22 +139,17 @@ pub fn run(
         (p[0] - scenario.goal[0]).hypot(p[1] - scenario.goal[1])
     };
     let mut error = error_of(&x);
+    let mut x_next;
     while error > limits.tolerance && t < limits.time_limit - 1e-9 {
         let out = controller.step(&x, scenario.goal)?;
+        x_next = plant.step(&x, out.command, dt);
         let record = StepRecord {
             time: t,
             state: x,
             object: plant.model.object_pose(&x),
-            command: out.command,
-            source: out.source,
-            status: out.status,
-            iterations: out.iterations,
-            solves: out.solves,
-            solve_time: out.solve_time,
-            deadline_missed: out.deadline_missed,
-            push_force: out.plan.push_force.first().copied().unwrap_or(f64::NAN),
+            output: out,
         };
-        x = plant.step(&x, out.command, dt);
+        x = x_next;
         t += dt;
         error = error_of(&x);
         progress(&record, error);

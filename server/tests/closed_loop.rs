@@ -21,7 +21,7 @@ fn run_all(config: Config) {
         let worst_ms = out
             .steps
             .iter()
-            .map(|s| s.solve_time.as_secs_f64() * 1e3)
+            .map(|s| s.output.solve_time.as_secs_f64() * 1e3)
             .fold(0.0, f64::max);
         eprintln!(
             "{:28} reached={} error={:.3} m t={:.1} s steps={} worst={:.1} ms",

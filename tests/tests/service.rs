@@ -246,6 +246,7 @@ async fn demo_starts_and_stops_its_own_server() {
                 "--goal-bearing-deg",
                 "0",
                 "--quiet",
+                "--no-svg",
             ]),
             None,
         ),
