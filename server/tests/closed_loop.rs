@@ -1,8 +1,19 @@
 //! The reference scenarios (issue 2) in closed loop against the plant:
 //! each must bring the object within 5 cm of its goal in 40 s.
+//!
+//! The tests give each step a 1 s budget, so that their outcome does not
+//! depend on how loaded the machine is (test threads share one Ipopt lock);
+//! `freepush-server bench` measures the same runs under the real 50 ms
+//! deadline.
 
 use freepush_server::sim::{run, Plant, RunLimits, Scenario};
 use freepush_server::{Config, Controller, HessianStrategy};
+
+fn config() -> Config {
+    let mut c = Config::default();
+    c.mpc.deadline_ms = 1000.0;
+    c
+}
 
 fn run_all(config: Config) {
     let model = config.model();
@@ -41,12 +52,12 @@ fn run_all(config: Config) {
 
 #[test]
 fn reference_scenarios_reach_their_goals_with_default_settings() {
-    run_all(Config::default());
+    run_all(config());
 }
 
 #[test]
 fn reference_scenarios_reach_their_goals_with_the_other_hessian() {
-    let mut config = Config::default();
+    let mut config = config();
     config.mpc.hessian = match config.mpc.hessian {
         HessianStrategy::Exact => HessianStrategy::LimitedMemory,
         HessianStrategy::LimitedMemory => HessianStrategy::Exact,
@@ -60,7 +71,7 @@ fn pushes_reach_their_goals_when_the_plant_differs_from_the_model() {
     // towards the ends (1.5x the uniform inertia), more friction, and a
     // friction law three times as steep. (Mass alone would change nothing
     // of the motion: q̈ is invariant to scaling m and I together.)
-    let config = Config::default();
+    let config = config();
     let mut truth = config.object;
     truth.inertia = Some(1.5 * config.object.inertia());
     truth.mu = 0.6;

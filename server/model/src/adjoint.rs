@@ -199,12 +199,13 @@ impl Model {
     ) -> ([T; NX], [T; NU]) {
         let steps = substeps.max(1);
         let h = dt / steps as f64;
-        // Forward sweep, keeping every substep's start.
+        // Forward sweep, keeping every substep's start (the end state itself
+        // is not needed).
         let mut starts = Vec::with_capacity(steps);
-        let mut xs = *x;
-        for _ in 0..steps {
-            starts.push(xs);
-            xs = self.rk4(&xs, u, h, 1);
+        starts.push(*x);
+        for i in 1..steps {
+            let next = self.rk4(&starts[i - 1], u, h, 1);
+            starts.push(next);
         }
         let axpy = |x: &[T; NX], c: f64, k: &[T; NX]| -> [T; NX] {
             std::array::from_fn(|i| x[i] + k[i] * c)
