@@ -26,6 +26,9 @@ pub struct LoadOptions {
     pub duration: Duration,
     /// Distance of each goal from the box, m (bearings vary per robot).
     pub goal_distance: f64,
+    /// Robot i opens its session `i / sessions · ramp_up` after the start
+    /// (zero: all at once).
+    pub ramp_up: Duration,
     pub config: pb::Config,
 }
 
@@ -77,6 +80,12 @@ fn bearing(i: usize, k: u64) -> f64 {
 
 async fn robot(client: Client, i: usize, options: LoadOptions, end: Instant) -> RobotResult {
     let mut out = RobotResult::default();
+    tokio::time::sleep(
+        options
+            .ramp_up
+            .mul_f64(i as f64 / options.sessions.max(1) as f64),
+    )
+    .await;
     let model = config::model(&options.config);
     let period = Duration::from_secs_f64(1.0 / options.rate_hz);
     let mut plant = Plant::at_origin(model, period.as_secs_f64());

@@ -151,6 +151,10 @@ enum Command {
         /// Distance of each robot's goals, m.
         #[arg(long, default_value_t = 1.5, value_parser = positive_f64)]
         goal_distance: f64,
+        /// Spread the robots' session starts evenly over this many seconds
+        /// (0: all start at once, the worst case for cold first solves).
+        #[arg(long, default_value_t = 0.0, value_parser = finite_non_negative)]
+        ramp_up_s: f64,
         /// Configuration file (JSON).
         #[arg(long)]
         config: Option<PathBuf>,
@@ -160,6 +164,13 @@ enum Command {
         #[command(flatten)]
         conn: Conn,
     },
+}
+
+fn finite_non_negative(s: &str) -> Result<f64, String> {
+    match finite_f64(s)? {
+        v if v >= 0.0 => Ok(v),
+        v => Err(format!("must be >= 0, got {v}")),
+    }
 }
 
 fn finite_f64(s: &str) -> Result<f64, String> {
@@ -459,6 +470,7 @@ async fn run(command: Command, local: Option<String>) -> Result<bool, Failure> {
             rate,
             duration,
             goal_distance,
+            ramp_up_s,
             config,
             json,
             conn,
@@ -478,6 +490,7 @@ async fn run(command: Command, local: Option<String>) -> Result<bool, Failure> {
                     rate_hz: rate,
                     duration: Duration::from_secs_f64(duration),
                     goal_distance,
+                    ramp_up: Duration::from_secs_f64(ramp_up_s),
                     config,
                 },
             )

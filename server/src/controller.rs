@@ -85,6 +85,9 @@ pub struct StepOutput {
     pub iterations: u32,
     /// Number of Ipopt solves this step made (more than one on a restart).
     pub solves: u32,
+    /// Whether this step solved from rolled-out guesses instead of (only)
+    /// the warm start: the first step, a moved goal, or a parked plan.
+    pub restarted: bool,
     /// Wall-clock time spent in the solver.
     pub solve_time: Duration,
     /// Whether the deadline cut this step's solves before any produced a
@@ -257,9 +260,16 @@ impl Controller {
             let mut last_solve = Duration::ZERO;
             for turn in self.guess_order(&x0, goal) {
                 let left = deadline.saturating_duration_since(Instant::now());
-                // With a usable plan in hand, start another guess only if a
-                // solve like the last one still fits: a cut solve buys nothing.
-                if left.is_zero() || (attempts.best.is_some() && left < last_solve * 3 / 2) {
+                // Stop at the first plan that moves the box: the guesses are
+                // ordered by promise, and every further solve delays the other
+                // sessions on this worker. Otherwise start another guess only
+                // if a solve like the last one still fits.
+                if let Some((_, sol)) = &attempts.best {
+                    if !self.is_stuck(&sol.x) || left < last_solve * 3 / 2 {
+                        break;
+                    }
+                }
+                if left.is_zero() {
                     break;
                 }
                 self.set_guess(turn);
@@ -283,6 +293,7 @@ impl Controller {
             status: attempts.last_status.unwrap_or(Status::Failed),
             iterations: attempts.iterations,
             solves: attempts.solves,
+            restarted: restart,
             solve_time,
             // A miss is a step whose command could not come from a fresh plan
             // because the deadline cut its solves.
@@ -324,6 +335,7 @@ impl Controller {
             status: Status::DeadlineReached,
             iterations: 0,
             solves: 0,
+            restarted: false,
             solve_time: Duration::ZERO,
             deadline_missed: true,
             cost: f64::NAN,

@@ -21,8 +21,10 @@ fn warm_start_needs_fewer_iterations_than_the_cold_start() {
     assert_eq!(cold.source, CommandSource::Plan);
     // The next measured state is the plan's own prediction.
     let next = cold.plan.states[1];
+    assert!(cold.restarted, "the first step solves from guesses");
     let warm = ctl.step(&next, GOAL).unwrap();
     assert_eq!(warm.solves, 1, "a good warm start needs no restart");
+    assert!(!warm.restarted);
     assert!(
         warm.iterations < cold.iterations,
         "warm {} vs cold {}",
@@ -131,12 +133,14 @@ fn a_moved_goal_restarts_from_fresh_guesses() {
         "same goal: warm start"
     );
     // The old solution belongs to the old goal: the controller drops it and
-    // solves from the rolled-out guesses (all three, given the time).
+    // solves from the rolled-out guesses.
     let moved = [GOAL[0] - 0.5, GOAL[1] + 1.0, 0.0];
     let out = ctl.step(&first.plan.states[2], moved).unwrap();
-    assert_eq!(out.solves, 3);
+    assert!(out.restarted);
     assert_eq!(out.source, CommandSource::Plan);
     // A goal nudged by less than 5 cm keeps the warm start.
     let nudged = [moved[0] + 0.01, moved[1], 0.0];
-    assert_eq!(ctl.step(&out.plan.states[1], nudged).unwrap().solves, 1);
+    let out = ctl.step(&out.plan.states[1], nudged).unwrap();
+    assert!(!out.restarted);
+    assert_eq!(out.solves, 1);
 }
