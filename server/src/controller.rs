@@ -238,11 +238,8 @@ impl Controller {
         }
 
         if let Some(source) = &self.warm_source {
-            shift_solution(self.solver.problem(), source, &mut self.warm);
-            for _ in 0..std::mem::take(&mut self.skipped) {
-                let once = self.warm.clone();
-                shift_solution(self.solver.problem(), &once, &mut self.warm);
-            }
+            let steps = 1 + std::mem::take(&mut self.skipped);
+            shift_solution(self.solver.problem(), source, &mut self.warm, steps);
             let report = self.solver.solve(Start::Warm(&self.warm), Some(deadline))?;
             attempts.record(&report, self.solver.solution());
         }
@@ -474,38 +471,49 @@ impl Attempts {
     }
 }
 
-/// The previous solution advanced by one interval: every block moves one
-/// step earlier and the last is extended by holding its control.
-fn shift_solution(problem: &PushProblem, prev: &Solution, out: &mut Solution) {
+/// Appends `src` advanced by `k` blocks of `width`: every block moves `k`
+/// earlier and the last one is repeated `k` times at the end.
+fn shift_into(src: &[f64], dst: &mut Vec<f64>, width: usize, k: usize) {
+    dst.extend_from_slice(&src[k * width..]);
+    let last = &src[src.len() - width..];
+    for _ in 0..k {
+        dst.extend_from_slice(last);
+    }
+}
+
+/// The previous solution advanced by `steps` intervals (the control periods
+/// since it was computed): every block moves that many earlier, the tail
+/// holds the last control, and the tail's states are rolled forward under
+/// it so the final gaps start closed.
+fn shift_solution(problem: &PushProblem, prev: &Solution, out: &mut Solution, steps: usize) {
     let n = problem.horizon();
-    let shift_blocks = |src: &[f64], dst: &mut Vec<f64>, width: usize| {
+    let k = steps.clamp(1, n);
+    for (src, dst) in [
+        (&prev.x, &mut out.x),
+        (&prev.z_lower, &mut out.z_lower),
+        (&prev.z_upper, &mut out.z_upper),
+    ] {
         dst.clear();
-        dst.extend_from_slice(&src[width..]);
-        dst.extend_from_slice(&src[src.len() - width..]);
-    };
-    shift_blocks(&prev.x, &mut out.x, BLOCK);
-    shift_blocks(&prev.z_lower, &mut out.z_lower, BLOCK);
-    shift_blocks(&prev.z_upper, &mut out.z_upper, BLOCK);
+        shift_into(src, dst, BLOCK, k);
+    }
     // Multipliers: 9 gap rows per interval, then (optionally) one force row each.
     out.lambda.clear();
-    out.lambda.extend_from_slice(&prev.lambda[NX..NX * n]);
-    out.lambda
-        .extend_from_slice(&prev.lambda[NX * (n - 1)..NX * n]);
+    shift_into(&prev.lambda[..NX * n], &mut out.lambda, NX, k);
     if prev.lambda.len() > NX * n {
-        out.lambda.extend_from_slice(&prev.lambda[NX * n + 1..]);
-        out.lambda.push(prev.lambda[prev.lambda.len() - 1]);
+        shift_into(&prev.lambda[NX * n..], &mut out.lambda, 1, k);
     }
-    // Roll the last state forward under the held control, so the final gap
-    // starts closed.
-    let last_x = problem.state(&out.x, n - 1);
-    let u = problem.control(&out.x, n - 1);
-    let next = problem
-        .model()
-        .rk4(&last_x, &u, problem.dt(), problem.substeps());
     let (lower, upper) = problem.bounds();
-    let xi = x_index(n);
-    for i in 0..NX {
-        out.x[xi + i] = next[i].clamp(lower[xi + i], upper[xi + i]);
+    for j in n - k..n {
+        let next = problem.model().rk4(
+            &problem.state(&out.x, j),
+            &problem.control(&out.x, j),
+            problem.dt(),
+            problem.substeps(),
+        );
+        let xi = x_index(j + 1);
+        for i in 0..NX {
+            out.x[xi + i] = next[i].clamp(lower[xi + i], upper[xi + i]);
+        }
     }
     debug_assert_eq!(u_index(n - 1) + NU + NX, out.x.len());
 }

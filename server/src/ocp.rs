@@ -14,7 +14,7 @@
 use std::collections::BTreeMap;
 
 use freepush_ipopt::Problem;
-use freepush_model::sens::{pose_function_derivatives, NZ, POSE_INPUTS};
+use freepush_model::sens::{pose_function_derivatives, pose_function_gradient, NZ, POSE_INPUTS};
 use freepush_model::state::ix;
 use freepush_model::{Control, Model, State, NU, NX};
 use num_dual::Dual2SVec64;
@@ -356,7 +356,8 @@ impl Problem for PushProblem {
             grad[u + 1] = 2.0 * self.r[1] * w[u + 1];
             if self.has_pose_cost(k + 1) {
                 let x = self.state(w, k + 1);
-                let (_, g, _) = self.pose_cost_derivatives(&x, k + 1 == self.horizon);
+                let terminal = k + 1 == self.horizon;
+                let g = pose_function_gradient(&self.model, &x, |p| self.pose_cost(p, terminal));
                 for (a, &i) in POSE_INPUTS.iter().enumerate() {
                     grad[x_index(k + 1) + i] += g[a];
                 }

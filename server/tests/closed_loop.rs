@@ -15,15 +15,16 @@ fn config() -> Config {
     c
 }
 
-fn run_all(config: Config) {
+/// Runs the first `count` reference scenarios against `plant` and asserts
+/// that every one is reached.
+fn run_all(config: Config, plant: &Plant, count: usize) {
     let model = config.model();
-    let plant = Plant::new(model);
     let mut controller = Controller::new(config).expect("controller");
     let mut failures = Vec::new();
-    for scenario in Scenario::reference(&model) {
+    for scenario in Scenario::reference(&model).into_iter().take(count) {
         let out = run(
             &mut controller,
-            &plant,
+            plant,
             &scenario,
             RunLimits::default(),
             |_, _| {},
@@ -44,15 +45,20 @@ fn run_all(config: Config) {
             worst_ms
         );
         if !out.reached {
-            failures.push(out.name.clone());
+            failures.push(format!("{} (error {:.3} m)", out.name, out.final_error));
         }
     }
     assert!(failures.is_empty(), "not reached: {failures:?}");
 }
 
+fn nominal_plant(config: &Config) -> Plant {
+    Plant::new(config.model())
+}
+
 #[test]
 fn reference_scenarios_reach_their_goals_with_default_settings() {
-    run_all(config());
+    let config = config();
+    run_all(config.clone(), &nominal_plant(&config), usize::MAX);
 }
 
 #[test]
@@ -62,7 +68,7 @@ fn reference_scenarios_reach_their_goals_with_the_other_hessian() {
         HessianStrategy::Exact => HessianStrategy::LimitedMemory,
         HessianStrategy::LimitedMemory => HessianStrategy::Exact,
     };
-    run_all(config);
+    run_all(config.clone(), &nominal_plant(&config), usize::MAX);
 }
 
 #[test]
@@ -76,26 +82,6 @@ fn pushes_reach_their_goals_when_the_plant_differs_from_the_model() {
     truth.inertia = Some(1.5 * config.object.inertia());
     truth.mu = 0.6;
     truth.friction_steepness = 3.0;
-    let model = config.model();
     let plant = Plant::new(freepush_model::Model::new(config.robot, truth));
-    let mut controller = Controller::new(config).expect("controller");
-    for scenario in Scenario::reference(&model).into_iter().take(3) {
-        let out = run(
-            &mut controller,
-            &plant,
-            &scenario,
-            RunLimits::default(),
-            |_, _| {},
-        )
-        .unwrap();
-        eprintln!(
-            "mismatch {:28} reached={} error={:.3} m t={:.1} s",
-            out.name, out.reached, out.final_error, out.sim_time
-        );
-        assert!(
-            out.reached,
-            "{} not reached: error {}",
-            out.name, out.final_error
-        );
-    }
+    run_all(config, &plant, 3);
 }

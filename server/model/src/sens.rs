@@ -144,6 +144,21 @@ impl Model {
 /// Inputs of the object pose: `[x_r, y_r, θ_r, φ, d]` as state indices.
 pub const POSE_INPUTS: [usize; 5] = [0, 1, 2, 5, 6];
 
+/// Gradient of a scalar function of the object pose with respect to
+/// [`POSE_INPUTS`], by first-order duals (what the objective gradient needs;
+/// [`pose_function_derivatives`] adds the Hessian).
+pub fn pose_function_gradient(
+    model: &Model,
+    x: &State,
+    g: impl Fn([Dual<5>; 3]) -> Dual<5>,
+) -> [f64; 5] {
+    let mut xd = x.map(Dual::<5>::from);
+    for (k, &i) in POSE_INPUTS.iter().enumerate() {
+        xd[i] = Dual::variable(x[i], k);
+    }
+    g(model.object_pose(&xd)).eps
+}
+
 /// Value, gradient and Hessian of a scalar function of the object pose,
 /// with respect to [`POSE_INPUTS`].
 pub fn pose_function_derivatives(

@@ -283,6 +283,13 @@ fn pose_cost_derivatives_match_finite_differences() {
         for (b, &col) in POSE_INPUTS.iter().enumerate() {
             let fd = central(&z, col, 1e-6, |z| [cost(model.object_pose(&split(z).0))]);
             assert_close("dJ", grad[b], fd[0], 1e-6);
+            let first_order = crate::sens::pose_function_gradient(&model, &x, |p| {
+                let dx = p[0] - goal[0];
+                let dy = p[1] - goal[1];
+                let dt = p[2] - goal[2];
+                dx * dx + dy * dy * 2.0 + dt * dt * 0.5
+            });
+            assert_close("dJ (first-order duals)", first_order[b], fd[0], 1e-6);
             let fd2 = central(&z, col, 1e-5, |z| {
                 pose_function_derivatives(&model, &split(z).0, |p| {
                     let dx = p[0] - goal[0];
