@@ -210,9 +210,27 @@ pub enum Status {
 }
 
 impl Status {
+    /// The snake-case name (`deadline_reached`), as in JSON and on the wire.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Status::Converged => "converged",
+            Status::Acceptable => "acceptable",
+            Status::DeadlineReached => "deadline_reached",
+            Status::IterationLimit => "iteration_limit",
+            Status::Infeasible => "infeasible",
+            Status::Failed => "failed",
+        }
+    }
+
     /// Converged or Acceptable.
     pub fn is_success(self) -> bool {
         matches!(self, Status::Converged | Status::Acceptable)
+    }
+}
+
+impl std::fmt::Display for Status {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.as_str())
     }
 }
 

@@ -1,5 +1,10 @@
 //! Generated gRPC types of `freepush.v1` (`proto/freepush/v1/freepush.proto`),
-//! shared by the server and the client. No solver is linked here.
+//! shared by the server and the clients, with the short names of their
+//! enum values and the one latency summary everybody reports. No solver is
+//! linked here.
+
+pub mod latency;
+pub mod names;
 
 pub mod v1 {
     tonic::include_proto!("freepush.v1");

@@ -11,6 +11,9 @@ fn axpy<T: Scalar>(x: &[T; NX], h: f64, k: &[T; NX]) -> [T; NX] {
     std::array::from_fn(|i| x[i] + k[i] * h)
 }
 
+/// Relative tolerance of [`Model::simulate`].
+pub const SIMULATE_TOLERANCE: f64 = 1e-12;
+
 impl Model {
     /// `substeps` classical RK4 steps over `dt` with `u` held constant.
     pub fn rk4<T: Scalar>(&self, x: &[T; NX], u: &[T; NU], dt: f64, substeps: usize) -> [T; NX] {
@@ -32,6 +35,20 @@ impl Model {
     pub fn track_velocity(&self, x: &State, v: f64, omega: f64, dt: f64, substeps: usize) -> State {
         let u: Control = [(v - x[3]) / dt, (omega - x[4]) / dt];
         self.rk4(x, &u, dt, substeps)
+    }
+
+    /// The states after each of `controls`, each held for `dt`, integrated
+    /// by [`Model::integrate`] to [`SIMULATE_TOLERANCE`]: what `Simulate`
+    /// and `freepush-server simulate` answer.
+    pub fn simulate(&self, x0: &State, controls: &[Control], dt: f64) -> Vec<State> {
+        let mut x = *x0;
+        controls
+            .iter()
+            .map(|u| {
+                x = self.integrate(&x, u, dt, SIMULATE_TOLERANCE);
+                x
+            })
+            .collect()
     }
 
     /// Integrates over `dt` with `u` held constant by adaptive Dormand–Prince

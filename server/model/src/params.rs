@@ -22,6 +22,38 @@ impl ParamError {
             reason: reason.into(),
         }
     }
+
+    /// The same error one level down: `prefix.field` (`prefix` alone when
+    /// the field is empty).
+    pub fn under(mut self, prefix: &str) -> Self {
+        if !prefix.is_empty() {
+            self.field = if self.field.is_empty() {
+                prefix.to_string()
+            } else {
+                format!("{prefix}.{}", self.field)
+            };
+        }
+        self
+    }
+}
+
+/// Checks that `value` is finite and in `[lo, hi]`. Every numeric setting
+/// has such a range: far beyond anything physical, it keeps the model,
+/// the integrators and the solver away from overflow and endless work.
+pub fn check_range(field: &str, value: f64, lo: f64, hi: f64) -> Result<(), ParamError> {
+    if !value.is_finite() {
+        Err(ParamError::new(
+            field,
+            format!("must be finite, got {value}"),
+        ))
+    } else if !(lo..=hi).contains(&value) {
+        Err(ParamError::new(
+            field,
+            format!("must be in [{lo}, {hi}], got {value}"),
+        ))
+    } else {
+        Ok(())
+    }
 }
 
 /// Checks that `value` is finite and strictly positive.
@@ -81,12 +113,20 @@ impl Default for RobotParams {
 }
 
 impl RobotParams {
+    /// Ranges: radius [0.01, 5] m, v_max (0, 5] m/s, omega_max (0, 10]
+    /// rad/s, a_max (0, 20] m/s², xi_max (0, 50] rad/s².
     pub fn validate(&self) -> Result<(), ParamError> {
-        check_positive("robot.radius", self.radius)?;
-        check_positive("robot.v_max", self.v_max)?;
-        check_positive("robot.omega_max", self.omega_max)?;
-        check_positive("robot.a_max", self.a_max)?;
-        check_positive("robot.xi_max", self.xi_max)
+        check_range("robot.radius", self.radius, 0.01, 5.0)?;
+        for (field, value, hi) in [
+            ("robot.v_max", self.v_max, 5.0),
+            ("robot.omega_max", self.omega_max, 10.0),
+            ("robot.a_max", self.a_max, 20.0),
+            ("robot.xi_max", self.xi_max, 50.0),
+        ] {
+            check_positive(field, value)?;
+            check_range(field, value, 0.0, hi)?;
+        }
+        Ok(())
     }
 }
 
@@ -143,14 +183,21 @@ impl ObjectParams {
             .unwrap_or(self.mass * (self.depth * self.depth + self.width * self.width) / 12.0)
     }
 
+    /// Ranges: depth and width [0.01, 10] m, mass [0.01, 10⁴] kg, inertia
+    /// [10⁻⁶, 10⁵] kg m², mu [0, 5], friction_steepness [0.01, 1000] s/m.
     pub fn validate(&self) -> Result<(), ParamError> {
-        check_positive("object.depth", self.depth)?;
-        check_positive("object.width", self.width)?;
-        check_positive("object.mass", self.mass)?;
+        check_range("object.depth", self.depth, 0.01, 10.0)?;
+        check_range("object.width", self.width, 0.01, 10.0)?;
+        check_range("object.mass", self.mass, 0.01, 1e4)?;
         if let Some(i) = self.inertia {
-            check_positive("object.inertia", i)?;
+            check_range("object.inertia", i, 1e-6, 1e5)?;
         }
-        check_non_negative("object.mu", self.mu)?;
-        check_positive("object.friction_steepness", self.friction_steepness)
+        check_range("object.mu", self.mu, 0.0, 5.0)?;
+        check_range(
+            "object.friction_steepness",
+            self.friction_steepness,
+            0.01,
+            1000.0,
+        )
     }
 }

@@ -1,0 +1,196 @@
+//! Every setting of freepush in one place: robot, object, MPC and session,
+//! each with its documented default ([`Default`]), its range
+//! (`validate()`, naming the field by its dotted path), its JSON form, and
+//! the one checked conversion from the API's proto messages into domain
+//! types ([`convert`]). The server, the client library and both command
+//! lines take their settings from here; nothing here links a solver.
+//!
+//! The partial form of a configuration (what a request or a `--config`
+//! file says, unset fields absent) is the proto message [`pb::Config`],
+//! which also reads JSON; [`Config::from_proto`] fills in the defaults and
+//! checks the result, and [`Config::to_proto`] gives the complete message
+//! back.
+
+pub mod convert;
+pub mod mpc;
+
+pub use convert::ProtoDefaults;
+pub use freepush_model::{FrictionModel, Model, ObjectParams, ParamError, RobotParams};
+pub use mpc::{HessianStrategy, MpcSettings};
+
+use freepush_proto::v1 as pb;
+use serde::Serialize;
+
+/// Everything a controller needs: the robot, the box and the MPC settings.
+/// This is the configuration `C` of the JSON interface.
+///
+/// It serialises (the effective configuration) but reads only through its
+/// partial form, [`parse_partial`] then [`Config::from_proto`], so that
+/// there is one schema and one place defaults are filled in.
+#[derive(Debug, Clone, PartialEq, Serialize, Default)]
+pub struct Config {
+    pub robot: RobotParams,
+    pub object: ObjectParams,
+    pub mpc: MpcSettings,
+}
+
+impl Config {
+    pub fn validate(&self) -> Result<(), ParamError> {
+        self.robot.validate()?;
+        self.object.validate()?;
+        self.mpc.validate()?;
+        if self.mpc.d_margin >= self.object.width / 2.0 {
+            return Err(ParamError::new(
+                "mpc.d_margin",
+                format!(
+                    "must be below half the object width ({}), got {}",
+                    self.object.width / 2.0,
+                    self.mpc.d_margin
+                ),
+            ));
+        }
+        Ok(())
+    }
+
+    pub fn model(&self) -> Model {
+        Model::new(self.robot, self.object)
+    }
+
+    /// Bound on |d|, m.
+    pub fn d_max(&self) -> f64 {
+        self.object.width / 2.0 - self.mpc.d_margin
+    }
+
+    /// Bound on |φ|, rad.
+    pub fn phi_max(&self) -> f64 {
+        self.mpc.phi_max()
+    }
+
+    /// The checked configuration a (partial) message describes: its set
+    /// fields over the defaults. Errors name fields relative to the
+    /// message (`mpc.horizon`); callers prefix them.
+    pub fn from_proto(
+        c: Option<&pb::Config>,
+        defaults: &ProtoDefaults,
+    ) -> Result<Self, ParamError> {
+        convert::config_from_proto(c, defaults)
+    }
+
+    /// The complete message: every field set, so that
+    /// [`Config::from_proto`] gives back exactly `self`.
+    pub fn to_proto(&self) -> pb::Config {
+        convert::config_to_proto(self)
+    }
+
+    /// Parses a partial JSON configuration and fills in the defaults.
+    /// Unknown fields, wrong types and out-of-range values are errors
+    /// naming the field (`mpc.horizon: must be in [2, 200], got 1`).
+    pub fn from_json(text: &str) -> Result<Self, ParamError> {
+        Self::from_proto(Some(&parse_partial(text)?), &ProtoDefaults::default())
+    }
+
+    /// The complete configuration as pretty JSON (what `freepush-server
+    /// config` and `freepush config` print).
+    pub fn to_json_pretty(&self) -> String {
+        serde_json::to_string_pretty(self).expect("configuration serialises")
+    }
+}
+
+/// Parses the partial form of a JSON configuration: fields absent in the
+/// text stay unset.
+pub fn parse_partial(text: &str) -> Result<pb::Config, ParamError> {
+    let mut de = serde_json::Deserializer::from_str(text);
+    let parsed: pb::Config = serde_path_to_error::deserialize(&mut de).map_err(json_error)?;
+    de.end()
+        .map_err(|e| ParamError::new("", format!("invalid JSON: {e}")))?;
+    Ok(parsed)
+}
+
+/// A serde error as a field error: `mpc.hessian: unknown value ...`.
+pub fn json_error(e: serde_path_to_error::Error<serde_json::Error>) -> ParamError {
+    let path = e.path().to_string();
+    let field = if path == "." { String::new() } else { path };
+    ParamError::new(field, e.into_inner().to_string())
+}
+
+/// Settings of one control session, beside its [`Config`].
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct SessionSettings {
+    /// Object distance to the goal that counts as reached, m. Default 0.05
+    /// (the benchmarks' success radius). Range [0.001, 10].
+    pub goal_tolerance: f64,
+    /// Contact is lost when the robot centre is more than this behind (or
+    /// into) the pushed face, or beyond its ends, m. Default 0.05. Range
+    /// [0.001, 1].
+    pub contact_tolerance: f64,
+    /// Replies carry the planned trajectories. Default false.
+    pub include_plan: bool,
+}
+
+impl Default for SessionSettings {
+    fn default() -> Self {
+        Self {
+            goal_tolerance: 0.05,
+            contact_tolerance: 0.05,
+            include_plan: false,
+        }
+    }
+}
+
+impl SessionSettings {
+    pub fn validate(&self) -> Result<(), ParamError> {
+        use freepush_model::params::check_range;
+        check_range("goal_tolerance", self.goal_tolerance, 0.001, 10.0)?;
+        check_range("contact_tolerance", self.contact_tolerance, 0.001, 1.0)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn defaults_are_valid_and_parse_from_empty_json() {
+        assert_eq!(Config::from_json("{}").unwrap(), Config::default());
+        Config::default().validate().unwrap();
+        SessionSettings::default().validate().unwrap();
+    }
+
+    #[test]
+    fn bad_values_name_their_field() {
+        let cases = [
+            (r#"{"mpc": {"horizon": 1}}"#, "mpc.horizon"),
+            (r#"{"mpc": {"dt": 1.5}}"#, "mpc.dt"),
+            (r#"{"mpc": {"phi_max_deg": 95}}"#, "mpc.phi_max_deg"),
+            (r#"{"mpc": {"q": [1, -1, 0]}}"#, "mpc.q[1]"),
+            (r#"{"mpc": {"d_margin": 0.4}}"#, "mpc.d_margin"),
+            (r#"{"mpc": {"deadline_ms": 1e30}}"#, "mpc.deadline_ms"),
+            (r#"{"mpc": {"max_iter": 4294967295}}"#, "mpc.max_iter"),
+            (r#"{"mpc": {"hessian": "bfgs"}}"#, "mpc.hessian"),
+            (r#"{"mpc": {"horizon": -3}}"#, "mpc.horizon"),
+            (r#"{"mpc": {"horizn": 3}}"#, "mpc.horizn"),
+            (r#"{"robot": {"radius": 0}}"#, "robot.radius"),
+            (r#"{"robot": {"radius": 1e300}}"#, "robot.radius"),
+            (r#"{"object": {"mu": -0.1}}"#, "object.mu"),
+            (r#"{"object": {"mass": 1e-300}}"#, "object.mass"),
+        ];
+        for (json, field) in cases {
+            let e = Config::from_json(json).unwrap_err();
+            assert_eq!(e.field, field, "{json}: {e}");
+        }
+        let e = Config::from_json(r#"{"mpc": {"horizn": 3}}"#).unwrap_err();
+        assert!(e.reason.contains("horizn"), "{e}");
+    }
+
+    #[test]
+    fn printed_configuration_reads_back_as_itself() {
+        let mut c = Config::default();
+        c.mpc.hessian = HessianStrategy::LimitedMemory;
+        c.mpc.min_push_force = Some(0.5);
+        c.object.friction_model = FrictionModel::Isotropic;
+        c.object.inertia = Some(0.07);
+        assert_eq!(Config::from_json(&c.to_json_pretty()).unwrap(), c);
+        let d = Config::default();
+        assert_eq!(Config::from_json(&d.to_json_pretty()).unwrap(), d);
+    }
+}

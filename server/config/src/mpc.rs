@@ -1,0 +1,136 @@
+//! Settings of the optimal control problem (MODEL.md section 5) and its solve.
+
+use freepush_model::params::{check_positive, check_range, ParamError};
+use serde::Serialize;
+
+/// How the OCP gives Ipopt the Hessian of the Lagrangian.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum HessianStrategy {
+    /// Exact second derivatives (forward-over-reverse duals).
+    #[default]
+    Exact,
+    /// Ipopt's limited-memory quasi-Newton (L-BFGS) approximation.
+    LimitedMemory,
+}
+
+/// Longest step budget a request may ask for, ms. A budget is wall-clock
+/// time a solver worker is held; ten seconds is far beyond any control
+/// loop and bounds what one request can take from the others.
+pub const MAX_DEADLINE_MS: f64 = 10_000.0;
+/// Most Ipopt iterations per solve a request may ask for.
+pub const MAX_ITER: u32 = 10_000;
+
+/// Settings of the optimal control problem and its solve.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct MpcSettings {
+    /// Number of intervals N. Default 50 (the paper uses 30, which stalls
+    /// short of goals off the pushing axis; see BENCHMARKS.md). Range [2, 200].
+    pub horizon: usize,
+    /// Sampling time δt, s. Default 0.1. Range [0.001, 1].
+    pub dt: f64,
+    /// RK4 steps per interval in the OCP's dynamics. Default 1. Range [1, 20].
+    pub substeps: usize,
+    /// Terminal weight diag(Q) on the object pose `[x, y, θ]`. Default
+    /// `[1, 1, 0]` (the goal is a position; heading free). The heading term
+    /// is `2 (1 - cos Δθ)`, which is Δθ² near the goal and smooth
+    /// everywhere. Each in [0, 10⁶].
+    pub q: [f64; 3],
+    /// Control weight diag(R) on `[a, ξ]`. Default `[1e-3, 1e-3]`. Each in
+    /// [0, 10⁶].
+    pub r: [f64; 2],
+    /// Weight of the object's squared distance to the goal at every
+    /// interval (a stage cost). Default 0.001: with the terminal cost alone
+    /// the plan only has to arrive by the horizon's end and the robot
+    /// creeps in; this small pull halves the time to the goal, while 0.005
+    /// and more make greedy plans that stall (BENCHMARKS.md). Range [0, 10⁶].
+    pub stage_position_weight: f64,
+    /// Bound on |φ|, the object's yaw relative to the robot, degrees.
+    /// Default 60. Range [1, 89].
+    pub phi_max_deg: f64,
+    /// Margin kept from the face's ends: |d| ≤ width/2 - d_margin, m.
+    /// Default 0.02 (so the paper's start at d = 0.25 m on the 0.585 m face
+    /// is inside the bounds). Range [0, width/2).
+    pub d_margin: f64,
+    /// When set, the path constraint f_n ≥ min_push_force (N) at every
+    /// interval. Default none. Range [0, 10⁴].
+    pub min_push_force: Option<f64>,
+    /// Wall-clock budget of one control step (all solves it makes), ms.
+    /// Default 50 (a 60 ms budget minus a margin for transport). Range
+    /// [1, 10000].
+    pub deadline_ms: f64,
+    /// Ipopt iteration limit per solve. Default 100. Range [1, 10000].
+    pub max_iter: u32,
+    /// Hessian strategy. Default `exact` (faster and more robust than the
+    /// limited-memory approximation in BENCHMARKS.md).
+    pub hessian: HessianStrategy,
+    /// Ipopt's convergence tolerance. Default 1e-4 (tighter costs
+    /// iterations and buys nothing measurable in closed loop). Range
+    /// [1e-15, 1].
+    pub tol: f64,
+}
+
+impl Default for MpcSettings {
+    fn default() -> Self {
+        Self {
+            horizon: 50,
+            dt: 0.1,
+            substeps: 1,
+            q: [1.0, 1.0, 0.0],
+            r: [1e-3, 1e-3],
+            stage_position_weight: 1e-3,
+            phi_max_deg: 60.0,
+            d_margin: 0.02,
+            min_push_force: None,
+            deadline_ms: 50.0,
+            max_iter: 100,
+            hessian: HessianStrategy::default(),
+            tol: 1e-4,
+        }
+    }
+}
+
+fn check_count(field: &str, value: usize, lo: usize, hi: usize) -> Result<(), ParamError> {
+    if (lo..=hi).contains(&value) {
+        Ok(())
+    } else {
+        Err(ParamError::new(
+            field,
+            format!("must be in [{lo}, {hi}], got {value}"),
+        ))
+    }
+}
+
+impl MpcSettings {
+    pub fn validate(&self) -> Result<(), ParamError> {
+        check_count("mpc.horizon", self.horizon, 2, 200)?;
+        check_positive("mpc.dt", self.dt)?;
+        check_range("mpc.dt", self.dt, 0.001, 1.0)?;
+        check_count("mpc.substeps", self.substeps, 1, 20)?;
+        for (i, q) in self.q.iter().enumerate() {
+            check_range(&format!("mpc.q[{i}]"), *q, 0.0, 1e6)?;
+        }
+        for (i, r) in self.r.iter().enumerate() {
+            check_range(&format!("mpc.r[{i}]"), *r, 0.0, 1e6)?;
+        }
+        check_range(
+            "mpc.stage_position_weight",
+            self.stage_position_weight,
+            0.0,
+            1e6,
+        )?;
+        check_range("mpc.phi_max_deg", self.phi_max_deg, 1.0, 89.0)?;
+        check_range("mpc.d_margin", self.d_margin, 0.0, 10.0)?;
+        if let Some(f) = self.min_push_force {
+            check_range("mpc.min_push_force", f, 0.0, 1e4)?;
+        }
+        check_range("mpc.deadline_ms", self.deadline_ms, 1.0, MAX_DEADLINE_MS)?;
+        check_count("mpc.max_iter", self.max_iter as usize, 1, MAX_ITER as usize)?;
+        check_range("mpc.tol", self.tol, 1e-15, 1.0)
+    }
+
+    /// Bound on |φ|, rad.
+    pub fn phi_max(&self) -> f64 {
+        self.phi_max_deg.to_radians()
+    }
+}
