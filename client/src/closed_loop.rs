@@ -1,4 +1,4 @@
-//! A closed-loop push through the service: the embedded [`Plant`]
+//! A closed-loop push through the service: a [`Plant`]
 //! produces observations, the server's MPC answers with velocity
 //! commands over a [`Session`], the plant applies them.
 //!
@@ -8,11 +8,13 @@
 
 use std::time::{Duration, Instant};
 
-use freepush_model::State;
+use freepush_config::convert::observation_msg;
+use freepush_model::Observation;
+use freepush_plant::Plant;
+use freepush_proto::latency::Latencies;
+use freepush_proto::names::short_name_of;
 use freepush_proto::v1 as pb;
 
-use crate::latency::Summary;
-use crate::plant::Plant;
 use crate::session::Session;
 use crate::Result;
 
@@ -33,20 +35,21 @@ impl Default for LoopOptions {
     fn default() -> Self {
         Self {
             time_limit: 40.0,
-            tolerance: crate::config::DEFAULT_GOAL_TOLERANCE,
+            tolerance: freepush_config::SessionSettings::default().goal_tolerance,
             realtime: false,
             reply_timeout: Duration::from_secs(30),
         }
     }
 }
 
-/// One control period of a run: the state observed and the reply to it.
+/// One control period of a run: the plant's truth, and the reply to what
+/// the robot observed of it.
 #[derive(Debug, Clone)]
 pub struct StepRecord {
     /// Simulated time of the observation, s.
     pub time: f64,
-    pub state: State,
-    pub object: [f64; 3],
+    /// The true poses and velocities (the observation sent may be noisy).
+    pub truth: Observation,
     /// Object distance to the goal at the observation, m (client-side).
     pub goal_distance: f64,
     pub reply: pb::ControlReply,
@@ -64,8 +67,8 @@ impl StepRecord {
     }
 
     /// The reply's status as a short name (`converged`).
-    pub fn status(&self) -> &'static str {
-        crate::json::status_name(self.reply.status)
+    pub fn status(&self) -> String {
+        short_name_of::<pb::SolveStatus>(self.reply.status)
     }
 }
 
@@ -75,7 +78,7 @@ pub struct LoopOutcome {
     pub reached: bool,
     pub final_error: f64,
     pub sim_time: f64,
-    pub final_state: State,
+    pub final_truth: Observation,
     pub goal: pb::Goal,
     pub steps: Vec<StepRecord>,
     /// Stream re-opens during the run (each one makes a cold solve).
@@ -85,34 +88,24 @@ pub struct LoopOutcome {
 }
 
 impl LoopOutcome {
-    pub fn round_trip(&self) -> Summary {
-        Summary::of(
-            &self
-                .steps
-                .iter()
-                .map(|s| s.round_trip_ms)
-                .collect::<Vec<_>>(),
-        )
+    fn latencies(&self, ms: impl Fn(&StepRecord) -> f64) -> pb::LatencySummary {
+        let mut l = Latencies::new();
+        for s in &self.steps {
+            l.record_ms(ms(s));
+        }
+        l.summary()
     }
 
-    pub fn server(&self) -> Summary {
-        Summary::of(
-            &self
-                .steps
-                .iter()
-                .map(StepRecord::server_ms)
-                .collect::<Vec<_>>(),
-        )
+    pub fn round_trip(&self) -> pb::LatencySummary {
+        self.latencies(|s| s.round_trip_ms)
     }
 
-    pub fn solve(&self) -> Summary {
-        Summary::of(
-            &self
-                .steps
-                .iter()
-                .map(StepRecord::solve_ms)
-                .collect::<Vec<_>>(),
-        )
+    pub fn server(&self) -> pb::LatencySummary {
+        self.latencies(StepRecord::server_ms)
+    }
+
+    pub fn solve(&self) -> pb::LatencySummary {
+        self.latencies(StepRecord::solve_ms)
     }
 
     pub fn deadline_misses(&self) -> usize {
@@ -136,7 +129,7 @@ impl LoopOutcome {
 /// commands from its own copy).
 pub async fn run(
     session: &mut Session,
-    plant: &mut Plant,
+    plant: &mut dyn Plant,
     goal: pb::Goal,
     options: LoopOptions,
     mut progress: impl FnMut(&StepRecord),
@@ -145,31 +138,31 @@ pub async fn run(
     let start = Instant::now();
     let reconnects_before = session.reconnects();
     let mut ticker = options.realtime.then(|| {
-        let mut t = tokio::time::interval(Duration::from_secs_f64(plant.dt));
+        let mut t = tokio::time::interval(Duration::from_secs_f64(plant.dt()));
         t.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
         t
     });
     let mut steps = Vec::new();
-    let mut error = plant.distance_to(&goal);
+    let distance = |p: [f64; 3]| (p[0] - goal.x).hypot(p[1] - goal.y);
+    let mut error = distance(plant.object_pose());
     let mut seq = 0u64;
-    while error > options.tolerance && plant.time < options.time_limit - 1e-9 {
+    while error > options.tolerance && plant.time() < options.time_limit - 1e-9 {
         if let Some(t) = &mut ticker {
             t.tick().await;
         }
-        let observation = plant.observation(seq);
+        let observation = observation_msg(seq, &plant.observe());
         let sent = Instant::now();
         let reply = session.step(observation).await?;
         let round_trip_ms = sent.elapsed().as_secs_f64() * 1e3;
         let record = StepRecord {
-            time: plant.time,
-            state: plant.state,
-            object: plant.object_pose(),
+            time: plant.time(),
+            truth: plant.truth(),
             goal_distance: error,
             reply,
             round_trip_ms,
         };
         plant.step(record.reply.v, record.reply.omega);
-        error = plant.distance_to(&goal);
+        error = distance(plant.object_pose());
         progress(&record);
         steps.push(record);
         seq += 1;
@@ -177,8 +170,8 @@ pub async fn run(
     Ok(LoopOutcome {
         reached: error <= options.tolerance,
         final_error: error,
-        sim_time: plant.time,
-        final_state: plant.state,
+        sim_time: plant.time(),
+        final_truth: plant.truth(),
         goal,
         steps,
         reconnects: session.reconnects() - reconnects_before,

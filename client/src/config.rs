@@ -1,12 +1,15 @@
 //! Typed builders for the messages that configure the MPC
-//! ([`pb::Config`], [`pb::SessionConfig`], [`pb::Goal`]), the JSON form of
-//! a configuration (the same schema as `freepush-server`'s offline
-//! commands), and the resolution of a configuration against the model's
-//! defaults for the client's embedded plant.
+//! ([`pb::Config`], [`pb::SessionConfig`], [`pb::Goal`]).
 //!
-//! Every setter has the name of its proto field. A field left unset is
-//! left unset in the message, so the server applies its documented
-//! default; the builders never invent values.
+//! Every setter has the name of its proto field and sets that field only.
+//! A field left unset is left unset in the message, so the server applies
+//! its default; the builders never invent values. What each setting means,
+//! its default and its range are documented once, on the settings of
+//! [`freepush_config`] ([`RobotParams`](freepush_config::RobotParams),
+//! [`ObjectParams`](freepush_config::ObjectParams),
+//! [`MpcSettings`](freepush_config::MpcSettings),
+//! [`SessionSettings`](freepush_config::SessionSettings)), and
+//! [`effective`] shows the complete configuration a message means.
 //!
 //! ```
 //! use freepush_client::config::{ConfigBuilder, SessionConfigBuilder};
@@ -21,16 +24,17 @@
 //! assert_eq!(session.config.unwrap().mpc.unwrap().horizon, Some(20));
 //! ```
 
-use freepush_model::{Model, ObjectParams, RobotParams};
+use freepush_config::{Config, ParamError, ProtoDefaults};
 use freepush_proto::v1 as pb;
-use serde::{Deserialize, Serialize};
 
+pub use freepush_config::parse_partial;
 pub use pb::{FrictionModel, Hessian};
 
-/// Default MPC sampling time of the server, s (used when `mpc.dt` is unset).
-pub const DEFAULT_DT: f64 = 0.1;
-/// Default goal tolerance of a session, m.
-pub const DEFAULT_GOAL_TOLERANCE: f64 = 0.05;
+/// The complete, checked configuration that `config` means with every
+/// unset field at its default (the server's `--default-deadline-ms` aside).
+pub fn effective(config: &pb::Config) -> Result<Config, ParamError> {
+    Config::from_proto(Some(config), &ProtoDefaults::default())
+}
 
 macro_rules! setters {
     ($($(#[$doc:meta])* $name:ident: $ty:ty),* $(,)?) => {
@@ -50,15 +54,15 @@ pub struct RobotBuilder(pub pb::RobotParams);
 
 impl RobotBuilder {
     setters! {
-        /// Disc radius, m (server default 0.27).
+        /// Disc radius, m
         radius: f64,
-        /// Forward speed limit, m/s (default 0.3).
+        /// Forward speed limit, m/s
         v_max: f64,
-        /// Turn-rate limit, rad/s (default 0.5).
+        /// Turn-rate limit, rad/s
         omega_max: f64,
-        /// Linear acceleration limit, m/s² (default 0.5).
+        /// Linear acceleration limit, m/s²
         a_max: f64,
-        /// Angular acceleration limit, rad/s² (default 1.0).
+        /// Angular acceleration limit, rad/s²
         xi_max: f64,
     }
 }
@@ -69,21 +73,21 @@ pub struct ObjectBuilder(pub pb::ObjectParams);
 
 impl ObjectBuilder {
     setters! {
-        /// Extent along the pushing direction, m (default 0.386).
+        /// Extent along the pushing direction, m
         depth: f64,
-        /// Length of the pushed face, m (default 0.585).
+        /// Length of the pushed face, m
         width: f64,
-        /// Mass, kg (default 1.5).
+        /// Mass, kg
         mass: f64,
-        /// Yaw inertia, kg m² (default: uniform box).
+        /// Yaw inertia, kg m²
         inertia: f64,
-        /// Ground friction coefficient (default 0.4).
+        /// Ground friction coefficient
         mu: f64,
-        /// Steepness of the friction sigmoid, s/m (default 1).
+        /// Steepness of the friction sigmoid, s/m
         friction_steepness: f64,
     }
 
-    /// Friction law (default tanh).
+    /// Friction law
     pub fn friction_model(mut self, model: FrictionModel) -> Self {
         self.0.friction_model = model as i32;
         self
@@ -96,41 +100,41 @@ pub struct MpcBuilder(pub pb::MpcSettings);
 
 impl MpcBuilder {
     setters! {
-        /// Number of intervals N (default 30).
+        /// Number of intervals N
         horizon: u32,
-        /// Sampling time, s (default 0.1).
+        /// Sampling time, s
         dt: f64,
-        /// RK4 steps per interval (default 1).
+        /// RK4 steps per interval
         substeps: u32,
-        /// Stage weight on the object's squared distance to the goal (default 0).
+        /// Stage weight on the object's squared distance to the goal
         stage_position_weight: f64,
-        /// Bound on |φ|, degrees (default 60).
+        /// Bound on |φ|, degrees
         phi_max_deg: f64,
-        /// Margin from the face's ends, m (default 0.02).
+        /// Margin from the face's ends, m
         d_margin: f64,
-        /// Path constraint f_n ≥ value, N (default: none).
+        /// Path constraint f_n ≥ value, N
         min_push_force: f64,
-        /// Wall-clock deadline of one control step, ms (default 50).
+        /// Wall-clock deadline of one control step, ms
         deadline_ms: f64,
-        /// Ipopt iteration limit per solve (default 100).
+        /// Ipopt iteration limit per solve
         max_iter: u32,
-        /// Ipopt convergence tolerance (default 1e-6).
+        /// Ipopt convergence tolerance
         tol: f64,
     }
 
-    /// Terminal weight diag(Q) on the object pose `[x, y, θ]` (default `[1, 1, 0]`).
+    /// Terminal weight diag(Q) on the object pose `[x, y, θ]`
     pub fn q(mut self, q: [f64; 3]) -> Self {
         self.0.q = q.to_vec();
         self
     }
 
-    /// Control weight diag(R) on `[a, ξ]` (default `[1e-3, 1e-3]`).
+    /// Control weight diag(R) on `[a, ξ]`
     pub fn r(mut self, r: [f64; 2]) -> Self {
         self.0.r = r.to_vec();
         self
     }
 
-    /// Hessian strategy (default: the server's, limited memory).
+    /// Hessian strategy
     pub fn hessian(mut self, hessian: Hessian) -> Self {
         self.0.hessian = hessian as i32;
         self
@@ -214,13 +218,13 @@ impl SessionConfigBuilder {
         self
     }
 
-    /// Object distance to the goal that counts as reached, m (default 0.05).
+    /// Object distance to the goal that counts as reached, m
     pub fn goal_tolerance(mut self, m: f64) -> Self {
         self.session.goal_tolerance = Some(m);
         self
     }
 
-    /// Separation above which the contact counts as lost, m (default 0.05).
+    /// Separation above which the contact counts as lost, m
     pub fn contact_tolerance(mut self, m: f64) -> Self {
         self.session.contact_tolerance = Some(m);
         self
@@ -235,177 +239,6 @@ impl SessionConfigBuilder {
     pub fn build(self) -> pb::SessionConfig {
         self.session
     }
-}
-
-// ---------- JSON form ----------
-
-/// `robot` section of the JSON configuration.
-#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct RobotJson {
-    pub radius: Option<f64>,
-    pub v_max: Option<f64>,
-    pub omega_max: Option<f64>,
-    pub a_max: Option<f64>,
-    pub xi_max: Option<f64>,
-}
-
-/// `object` section of the JSON configuration.
-#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct ObjectJson {
-    pub depth: Option<f64>,
-    pub width: Option<f64>,
-    pub mass: Option<f64>,
-    pub inertia: Option<f64>,
-    pub mu: Option<f64>,
-    pub friction_steepness: Option<f64>,
-    /// `"tanh"` or `"isotropic"`.
-    pub friction_model: Option<String>,
-}
-
-/// `mpc` section of the JSON configuration.
-#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct MpcJson {
-    pub horizon: Option<u32>,
-    pub dt: Option<f64>,
-    pub substeps: Option<u32>,
-    pub q: Option<Vec<f64>>,
-    pub r: Option<Vec<f64>>,
-    pub stage_position_weight: Option<f64>,
-    pub phi_max_deg: Option<f64>,
-    pub d_margin: Option<f64>,
-    pub min_push_force: Option<f64>,
-    pub deadline_ms: Option<f64>,
-    pub max_iter: Option<u32>,
-    /// `"exact"` or `"limited_memory"`.
-    pub hessian: Option<String>,
-    pub tol: Option<f64>,
-}
-
-/// The JSON configuration `{"robot": …, "object": …, "mpc": …}`, the same
-/// schema as `freepush-server`'s offline commands; absent fields are unset.
-#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct ConfigJson {
-    #[serde(default)]
-    pub robot: Option<RobotJson>,
-    #[serde(default)]
-    pub object: Option<ObjectJson>,
-    #[serde(default)]
-    pub mpc: Option<MpcJson>,
-}
-
-impl ConfigJson {
-    /// Parses the JSON text of a configuration.
-    pub fn parse(text: &str) -> crate::Result<Self> {
-        serde_json::from_str(text).map_err(|e| crate::Error::Input(format!("config: {e}")))
-    }
-
-    /// The proto message; unknown enum names are refused, naming the field.
-    pub fn to_proto(&self) -> crate::Result<pb::Config> {
-        let robot = self.robot.as_ref().map(|r| pb::RobotParams {
-            radius: r.radius,
-            v_max: r.v_max,
-            omega_max: r.omega_max,
-            a_max: r.a_max,
-            xi_max: r.xi_max,
-        });
-        let object = match &self.object {
-            None => None,
-            Some(o) => Some(pb::ObjectParams {
-                depth: o.depth,
-                width: o.width,
-                mass: o.mass,
-                inertia: o.inertia,
-                mu: o.mu,
-                friction_steepness: o.friction_steepness,
-                friction_model: match o.friction_model.as_deref() {
-                    None => FrictionModel::Unspecified,
-                    Some("tanh") => FrictionModel::Tanh,
-                    Some("isotropic") => FrictionModel::Isotropic,
-                    Some(other) => {
-                        return Err(crate::Error::Input(format!(
-                            "config.object.friction_model: unknown `{other}` (tanh, isotropic)"
-                        )))
-                    }
-                } as i32,
-            }),
-        };
-        let mpc = match &self.mpc {
-            None => None,
-            Some(m) => Some(pb::MpcSettings {
-                horizon: m.horizon,
-                dt: m.dt,
-                substeps: m.substeps,
-                q: m.q.clone().unwrap_or_default(),
-                r: m.r.clone().unwrap_or_default(),
-                stage_position_weight: m.stage_position_weight,
-                phi_max_deg: m.phi_max_deg,
-                d_margin: m.d_margin,
-                min_push_force: m.min_push_force,
-                deadline_ms: m.deadline_ms,
-                max_iter: m.max_iter,
-                hessian: match m.hessian.as_deref() {
-                    None => Hessian::Unspecified,
-                    Some("exact") => Hessian::Exact,
-                    Some("limited_memory") => Hessian::LimitedMemory,
-                    Some(other) => {
-                        return Err(crate::Error::Input(format!(
-                            "config.mpc.hessian: unknown `{other}` (exact, limited_memory)"
-                        )))
-                    }
-                } as i32,
-                tol: m.tol,
-            }),
-        };
-        Ok(pb::Config { robot, object, mpc })
-    }
-}
-
-// ---------- resolution against defaults ----------
-
-/// The robot parameters a configuration means: its set fields over the
-/// model's defaults.
-pub fn robot_params(config: &pb::Config) -> RobotParams {
-    let mut p = RobotParams::default();
-    if let Some(r) = &config.robot {
-        p.radius = r.radius.unwrap_or(p.radius);
-        p.v_max = r.v_max.unwrap_or(p.v_max);
-        p.omega_max = r.omega_max.unwrap_or(p.omega_max);
-        p.a_max = r.a_max.unwrap_or(p.a_max);
-        p.xi_max = r.xi_max.unwrap_or(p.xi_max);
-    }
-    p
-}
-
-/// The object parameters a configuration means: its set fields over the
-/// model's defaults.
-pub fn object_params(config: &pb::Config) -> ObjectParams {
-    let mut p = ObjectParams::default();
-    if let Some(o) = &config.object {
-        p.depth = o.depth.unwrap_or(p.depth);
-        p.width = o.width.unwrap_or(p.width);
-        p.mass = o.mass.unwrap_or(p.mass);
-        p.inertia = o.inertia.or(p.inertia);
-        p.mu = o.mu.unwrap_or(p.mu);
-        p.friction_steepness = o.friction_steepness.unwrap_or(p.friction_steepness);
-        if o.friction_model == FrictionModel::Isotropic as i32 {
-            p.friction_model = freepush_model::FrictionModel::Isotropic;
-        }
-    }
-    p
-}
-
-/// The model a configuration describes (for the embedded plant).
-pub fn model(config: &pb::Config) -> Model {
-    Model::new(robot_params(config), object_params(config))
-}
-
-/// The sampling time a configuration means, s.
-pub fn dt(config: &pb::Config) -> f64 {
-    config.mpc.as_ref().and_then(|m| m.dt).unwrap_or(DEFAULT_DT)
 }
 
 #[cfg(test)]
@@ -439,29 +272,30 @@ mod tests {
             FrictionModel::Isotropic as i32
         );
         assert_eq!(c.mpc.as_ref().unwrap().q, vec![1.0, 1.0, 0.5]);
-        let robot = robot_params(&c);
+        let e = effective(&c).unwrap();
         assert_eq!(
-            (robot.radius, robot.v_max, robot.omega_max),
-            (0.3, 0.4, 0.5)
+            (e.robot.radius, e.robot.v_max, e.robot.omega_max),
+            (0.3, 0.4, freepush_config::RobotParams::default().omega_max)
         );
-        let object = object_params(&c);
-        assert_eq!(object.mass, 2.0);
-        assert_eq!(object.width, 0.585);
+        assert_eq!(e.object.mass, 2.0);
         assert_eq!(
-            object.friction_model,
-            freepush_model::FrictionModel::Isotropic
+            e.object.width,
+            freepush_config::ObjectParams::default().width
         );
-        assert_eq!(dt(&c), DEFAULT_DT);
+        assert_eq!(
+            e.object.friction_model,
+            freepush_config::FrictionModel::Isotropic
+        );
+        assert_eq!(e.mpc.dt, freepush_config::MpcSettings::default().dt);
     }
 
     #[test]
     fn json_maps_onto_the_proto() {
-        let j = ConfigJson::parse(
+        let c = parse_partial(
             r#"{"mpc": {"horizon": 20, "hessian": "exact", "q": [1, 2, 0]}, "object": {"mu": 0.3}}"#,
         )
         .unwrap();
-        let c = j.to_proto().unwrap();
-        let m = c.mpc.unwrap();
+        let m = c.mpc.clone().unwrap();
         assert_eq!(m.horizon, Some(20));
         assert_eq!(m.hessian, Hessian::Exact as i32);
         assert_eq!(m.q, vec![1.0, 2.0, 0.0]);
@@ -471,11 +305,17 @@ mod tests {
 
     #[test]
     fn json_refuses_unknown_fields_and_names() {
-        assert!(ConfigJson::parse(r#"{"mpc": {"horizn": 3}}"#).is_err());
-        let e = ConfigJson::parse(r#"{"mpc": {"hessian": "bfgs"}}"#)
-            .unwrap()
-            .to_proto()
-            .unwrap_err();
-        assert!(e.to_string().contains("config.mpc.hessian"), "{e}");
+        assert_eq!(
+            parse_partial(r#"{"mpc": {"horizn": 3}}"#)
+                .unwrap_err()
+                .field,
+            "mpc.horizn"
+        );
+        assert_eq!(
+            parse_partial(r#"{"mpc": {"hessian": "bfgs"}}"#)
+                .unwrap_err()
+                .field,
+            "mpc.hessian"
+        );
     }
 }

@@ -48,6 +48,12 @@ pub enum Error {
     },
 }
 
+impl From<freepush_model::ParamError> for Error {
+    fn from(e: freepush_model::ParamError) -> Self {
+        Error::Input(e.to_string())
+    }
+}
+
 impl Error {
     /// The gRPC status code, when the server sent one.
     pub fn code(&self) -> Option<tonic::Code> {

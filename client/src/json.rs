@@ -2,35 +2,18 @@
 //! (`freepush plan`, `freepush stats`), with enum values as short
 //! snake-case names (`converged`, `plan`).
 
+use freepush_proto::names::short_name_of;
 use freepush_proto::v1 as pb;
 use serde_json::{json, Value};
 
 /// `SOLVE_STATUS_CONVERGED` → `converged`; unknown numbers as `unknown`.
-pub fn status_name(status: i32) -> &'static str {
-    use pb::SolveStatus::*;
-    match pb::SolveStatus::try_from(status) {
-        Ok(Unspecified) => "unspecified",
-        Ok(Converged) => "converged",
-        Ok(Acceptable) => "acceptable",
-        Ok(DeadlineReached) => "deadline_reached",
-        Ok(IterationLimit) => "iteration_limit",
-        Ok(Infeasible) => "infeasible",
-        Ok(Failed) => "failed",
-        Ok(ContactLost) => "contact_lost",
-        Err(_) => "unknown",
-    }
+pub fn status_name(status: i32) -> String {
+    short_name_of::<pb::SolveStatus>(status)
 }
 
 /// `COMMAND_SOURCE_PLAN` → `plan`.
-pub fn source_name(source: i32) -> &'static str {
-    use pb::CommandSource::*;
-    match pb::CommandSource::try_from(source) {
-        Ok(Unspecified) => "unspecified",
-        Ok(Plan) => "plan",
-        Ok(PreviousPlan) => "previous_plan",
-        Ok(Stop) => "stop",
-        Err(_) => "unknown",
-    }
+pub fn source_name(source: i32) -> String {
+    short_name_of::<pb::CommandSource>(source)
 }
 
 /// A finite number, or `null` (JSON has no NaN).

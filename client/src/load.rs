@@ -12,9 +12,11 @@ use freepush_proto::v1 as pb;
 use serde::Serialize;
 use tokio::time::MissedTickBehavior;
 
+use freepush_config::convert::observation_msg;
+use freepush_plant::{goal_from_pose, Plant, PlantKind, PlantSettings};
+use freepush_proto::latency::Latencies;
+
 use crate::config::{self, SessionConfigBuilder};
-use crate::latency::Summary;
-use crate::plant::{relative_goal, Plant};
 use crate::Client;
 
 /// What to run.
@@ -30,6 +32,8 @@ pub struct LoadOptions {
     /// (zero: all at once).
     pub ramp_up: Duration,
     pub config: pb::Config,
+    /// The world each robot pushes in (nominal sensing).
+    pub plant: PlantKind,
 }
 
 /// The summary of a load run.
@@ -40,12 +44,12 @@ pub struct LoadReport {
     pub duration_s: f64,
     pub observations: u64,
     pub replies: u64,
-    /// Observation sent → its reply received, ms.
-    pub round_trip_ms: Summary,
-    /// Server time (receipt to reply), ms.
-    pub server_ms: Summary,
-    /// Solver time, ms.
-    pub solve_ms: Summary,
+    /// Observation sent → its reply received.
+    pub round_trip_ms: pb::LatencySummary,
+    /// Server time (receipt to reply).
+    pub server_ms: pb::LatencySummary,
+    /// Solver time.
+    pub solve_ms: pb::LatencySummary,
     pub deadline_misses: u64,
     /// Observations the server skipped because a newer one arrived.
     pub dropped_observations: u64,
@@ -62,9 +66,9 @@ pub struct LoadReport {
 struct RobotResult {
     observations: u64,
     replies: u64,
-    round_trip: Vec<f64>,
-    server: Vec<f64>,
-    solve: Vec<f64>,
+    round_trip: Latencies,
+    server: Latencies,
+    solve: Latencies,
     deadline_misses: u64,
     dropped: u64,
     error: Option<String>,
@@ -86,11 +90,33 @@ async fn robot(client: Client, i: usize, options: LoadOptions, end: Instant) -> 
             .mul_f64(i as f64 / options.sessions.max(1) as f64),
     )
     .await;
-    let model = config::model(&options.config);
     let period = Duration::from_secs_f64(1.0 / options.rate_hz);
-    let mut plant = Plant::at_origin(model, period.as_secs_f64());
-    let mut goal = relative_goal(&model, &plant.state, options.goal_distance, bearing(i, 0));
-    let tolerance = config::DEFAULT_GOAL_TOLERANCE;
+    let c = match config::effective(&options.config) {
+        Ok(c) => c,
+        Err(e) => {
+            out.error = Some(format!("config.{e}"));
+            return out;
+        }
+    };
+    let start = [0.0; freepush_model::NX];
+    let mut plant = match PlantSettings::nominal(options.plant).build(
+        &c.robot,
+        &c.object,
+        &start,
+        period.as_secs_f64(),
+    ) {
+        Ok(p) => p,
+        Err(e) => {
+            out.error = Some(e.to_string());
+            return out;
+        }
+    };
+    let new_goal = |pose: [f64; 3], k: u64| {
+        let g = goal_from_pose(pose, options.goal_distance, bearing(i, k));
+        config::goal(g[0], g[1])
+    };
+    let mut goal = new_goal(plant.object_pose(), 0);
+    let tolerance = freepush_config::SessionSettings::default().goal_tolerance;
     let session_config = SessionConfigBuilder::new(goal.x, goal.y)
         .config(options.config.clone())
         .session_name(format!("load-{i}"))
@@ -119,16 +145,17 @@ async fn robot(client: Client, i: usize, options: LoadOptions, end: Instant) -> 
                 if seq > 0 {
                     plant.step(command.0, command.1);
                 }
-                if plant.distance_to(&goal) <= tolerance {
+                let p = plant.object_pose();
+                if (p[0] - goal.x).hypot(p[1] - goal.y) <= tolerance {
                     out.goals_reached += 1;
-                    goal = relative_goal(&model, &plant.state, options.goal_distance, bearing(i, out.goals_reached));
+                    goal = new_goal(p, out.goals_reached);
                     if let Err(e) = tx.set_goal(goal).await {
                         out.error = Some(e.to_string());
                         break;
                     }
                 }
                 sent_at.insert(seq, Instant::now());
-                if let Err(e) = tx.send(plant.observation(seq)).await {
+                if let Err(e) = tx.send(observation_msg(seq, &plant.observe())).await {
                     out.error = Some(e.to_string());
                     break;
                 }
@@ -139,13 +166,13 @@ async fn robot(client: Client, i: usize, options: LoadOptions, end: Instant) -> 
                 Ok(Some(r)) => {
                     let now = Instant::now();
                     if let Some(t) = sent_at.remove(&r.seq) {
-                        out.round_trip.push((now - t).as_secs_f64() * 1e3);
+                        out.round_trip.record(now - t);
                     }
                     // Older observations were skipped by the server.
                     sent_at = sent_at.split_off(&r.seq);
                     out.replies += 1;
-                    out.server.push(r.server_time_us as f64 / 1e3);
-                    out.solve.push(r.solve_time_us as f64 / 1e3);
+                    out.server.record(Duration::from_micros(r.server_time_us));
+                    out.solve.record(Duration::from_micros(r.solve_time_us));
                     out.deadline_misses += u64::from(r.deadline_missed);
                     out.dropped = out.dropped.max(r.dropped_observations);
                     command = (r.v, r.omega);
@@ -167,11 +194,11 @@ async fn robot(client: Client, i: usize, options: LoadOptions, end: Instant) -> 
         let drain = async {
             while let Ok(Some(r)) = rx.next_reply().await {
                 if let Some(t) = sent_at.remove(&r.seq) {
-                    out.round_trip.push(t.elapsed().as_secs_f64() * 1e3);
+                    out.round_trip.record(t.elapsed());
                 }
                 out.replies += 1;
-                out.server.push(r.server_time_us as f64 / 1e3);
-                out.solve.push(r.solve_time_us as f64 / 1e3);
+                out.server.record(Duration::from_micros(r.server_time_us));
+                out.solve.record(Duration::from_micros(r.solve_time_us));
                 out.deadline_misses += u64::from(r.deadline_missed);
                 out.dropped = out.dropped.max(r.dropped_observations);
             }
@@ -195,8 +222,12 @@ pub async fn run(client: &Client, options: LoadOptions) -> LoadReport {
             ..Default::default()
         }));
     }
-    let all = |f: fn(&RobotResult) -> &Vec<f64>| -> Vec<f64> {
-        results.iter().flat_map(|r| f(r).iter().copied()).collect()
+    let all = |f: fn(&RobotResult) -> &Latencies| {
+        let mut l = Latencies::new();
+        for r in &results {
+            l.merge(f(r));
+        }
+        l.summary()
     };
     let mut error_messages: Vec<String> = results.iter().filter_map(|r| r.error.clone()).collect();
     error_messages.sort();
@@ -209,9 +240,9 @@ pub async fn run(client: &Client, options: LoadOptions) -> LoadReport {
         duration_s: start.elapsed().as_secs_f64(),
         observations,
         replies,
-        round_trip_ms: Summary::of(&all(|r| &r.round_trip)),
-        server_ms: Summary::of(&all(|r| &r.server)),
-        solve_ms: Summary::of(&all(|r| &r.solve)),
+        round_trip_ms: all(|r| &r.round_trip),
+        server_ms: all(|r| &r.server),
+        solve_ms: all(|r| &r.solve),
         deadline_misses: results.iter().map(|r| r.deadline_misses).sum(),
         dropped_observations: results.iter().map(|r| r.dropped).sum(),
         unanswered: observations.saturating_sub(replies),

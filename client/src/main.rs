@@ -4,7 +4,8 @@
 //!   (starts a local `freepush-server` when no `--server` is given);
 //! - `plan`, `simulate`, `stats`: the one-shot RPCs, JSON out;
 //! - `health`: exit 0 iff the server reports SERVING (container HEALTHCHECK);
-//! - `load`: M real-time robots against a local server, latency summary.
+//! - `load`: M real-time robots against a local server, latency summary;
+//! - `config`: the effective configuration of a partial one, offline.
 //!
 //! Exit codes: 0 success, 1 failure (goal not reached, not serving, RPC
 //! error), 2 bad flags or input, 130 interrupted.
@@ -16,10 +17,11 @@ use std::time::Duration;
 
 use clap::{Args, Parser, Subcommand};
 use freepush_client::closed_loop::{self, LoopOptions};
-use freepush_client::config::{self, ConfigJson, SessionConfigBuilder};
+use freepush_client::config::{self, SessionConfigBuilder};
 use freepush_client::local_server::{locate_server, LocalServer, LocalServerOptions};
-use freepush_client::plant::{relative_goal, Plant};
 use freepush_client::{connect, json, load, pb, ConnectOptions, Error, ServingStatus};
+use freepush_plant::{relative_goal, PlantKind, PlantSettings};
+use freepush_proto::latency::brief;
 use serde::Deserialize;
 
 #[derive(Parser)]
@@ -81,12 +83,23 @@ enum Command {
         /// Simulated time limit, s.
         #[arg(long, default_value_t = 40.0, value_parser = positive_f64)]
         time_limit: f64,
-        /// Object distance to the goal that counts as reached, m.
-        #[arg(long, default_value_t = 0.05, value_parser = positive_f64)]
-        tolerance: f64,
+        /// Object distance to the goal that counts as reached, m
+        /// [default: the session's goal_tolerance].
+        #[arg(long, value_parser = positive_f64)]
+        tolerance: Option<f64>,
         /// Pace the loop at the control rate (wall clock) instead of lock-step.
         #[arg(long)]
         realtime: bool,
+        /// physics (rapier3d, Coulomb floor friction) or model (the
+        /// controller's own model). The default stays `model` until the
+        /// controller delivers on the physics plant (there it stops 5-10 cm
+        /// short today; BENCHMARKS.md).
+        #[arg(long, default_value = "model")]
+        plant: PlantKind,
+        /// Pose noise, no twist, one period of delay and a box ±20 % off
+        /// in mass and friction (the bench's realistic rows).
+        #[arg(long)]
+        realistic: bool,
         /// Configuration file (JSON: {"robot", "object", "mpc"}).
         #[arg(long)]
         config: Option<PathBuf>,
@@ -135,6 +148,10 @@ enum Command {
         #[command(flatten)]
         conn: Conn,
     },
+    /// Print the effective configuration: a partial configuration JSON on
+    /// stdin, the complete one with every default filled in on stdout (no
+    /// server needed; the same output as `freepush-server config`).
+    Config,
     /// Real-time load: M robots, each its own stream and plant (loopback only).
     Load {
         #[arg(long, env = "FREEPUSH_SERVER", default_value = freepush_client::DEFAULT_ADDRESS)]
@@ -151,6 +168,9 @@ enum Command {
         /// Distance of each robot's goals, m.
         #[arg(long, default_value_t = 1.5, value_parser = positive_f64)]
         goal_distance: f64,
+        /// physics or model: the world each robot pushes in.
+        #[arg(long, default_value = "model")]
+        plant: PlantKind,
         /// Spread the robots' session starts evenly over this many seconds
         /// (0: all start at once, the worst case for cold first solves).
         #[arg(long, default_value_t = 0.0, value_parser = finite_non_negative)]
@@ -208,6 +228,12 @@ enum Failure {
     Runtime(String),
 }
 
+impl From<freepush_config::ParamError> for Failure {
+    fn from(e: freepush_config::ParamError) -> Self {
+        Failure::Usage(format!("config.{e}"))
+    }
+}
+
 impl From<Error> for Failure {
     fn from(e: Error) -> Self {
         match e {
@@ -229,15 +255,30 @@ fn load_config(path: Option<&PathBuf>) -> Result<pb::Config, Failure> {
     };
     let text = std::fs::read_to_string(path)
         .map_err(|e| Failure::Usage(format!("cannot read {}: {e}", path.display())))?;
-    let parsed =
-        ConfigJson::parse(&text).map_err(|e| Failure::Usage(format!("{}: {e}", path.display())))?;
-    Ok(parsed.to_proto()?)
+    let parsed = config::parse_partial(&text)
+        .map_err(|e| Failure::Usage(format!("{}: config.{e}", path.display())))?;
+    // Refuse out-of-range values here, naming the field, before any server.
+    config::effective(&parsed)
+        .map_err(|e| Failure::Usage(format!("{}: config.{e}", path.display())))?;
+    Ok(parsed)
+}
+
+fn read_stdin() -> Result<String, Failure> {
+    let mut text = String::new();
+    std::io::stdin()
+        .read_to_string(&mut text)
+        .map_err(|e| Failure::Runtime(format!("reading stdin: {e}")))?;
+    Ok(text)
 }
 
 fn print_json(value: &serde_json::Value) -> Result<(), Failure> {
+    print_text(&value.to_string())
+}
+
+fn print_text(text: &str) -> Result<(), Failure> {
     use std::io::Write;
     let mut out = std::io::stdout().lock();
-    match writeln!(out, "{value}").and_then(|()| out.flush()) {
+    match writeln!(out, "{text}").and_then(|()| out.flush()) {
         Err(e) if e.kind() != std::io::ErrorKind::BrokenPipe => {
             Err(Failure::Runtime(format!("writing stdout: {e}")))
         }
@@ -252,26 +293,38 @@ async fn demo(
     goal_args: Goal,
     svg: Option<PathBuf>,
     time_limit: f64,
-    tolerance: f64,
+    tolerance: Option<f64>,
     realtime: bool,
+    plant_settings: PlantSettings,
     config: pb::Config,
     quiet: bool,
     conn: Conn,
 ) -> Result<bool, Failure> {
     let client = connect(&address, conn.options(3)).await?;
-    let model = config::model(&config);
-    let dt = config::dt(&config);
-    let mut plant = Plant::at_origin(model, dt);
-    let goal = relative_goal(
+    let c = config::effective(&config)?;
+    let model = c.model();
+    let dt = c.mpc.dt;
+    let state = [0.0; freepush_model::NX];
+    let mut plant = plant_settings
+        .build(&c.robot, &c.object, &state, dt)
+        .map_err(|e| Failure::Usage(e.to_string()))?;
+    let g = relative_goal(
         &model,
-        &plant.state,
+        &state,
         goal_args.goal_distance,
         goal_args.goal_bearing_deg,
     );
+    let goal = config::goal(g[0], g[1]);
     let start = plant.object_pose();
     println!(
-        "demo: push the {} x {} m box from ({:.3}, {:.3}) to ({:.3}, {:.3}): {} m at {}°; \
+        "demo on the {} plant{}: push the {} x {} m box from ({:.3}, {:.3}) to ({:.3}, {:.3}): {} m at {}°; \
          server {}{}",
+        plant_settings.kind.as_str(),
+        if plant_settings.mismatch.fraction > 0.0 {
+            " (realistic sensing, mismatched box)"
+        } else {
+            ""
+        },
         model.object.depth,
         model.object.width,
         start[0],
@@ -283,17 +336,21 @@ async fn demo(
         client.address(),
         if local { " (local)" } else { "" }
     );
-    let session_config = SessionConfigBuilder::new(goal.x, goal.y)
+    let mut builder = SessionConfigBuilder::new(goal.x, goal.y)
         .config(config.clone())
-        .goal_tolerance(tolerance)
-        .session_name("freepush demo")
-        .build();
+        .session_name("freepush demo");
+    if let Some(t) = tolerance {
+        builder = builder.goal_tolerance(t);
+    }
+    let tolerance =
+        tolerance.unwrap_or_else(|| freepush_config::SessionSettings::default().goal_tolerance);
+    let session_config = builder.build();
     let mut session = client.session(session_config).await?;
     let every = ((1.0 / dt).round() as usize).max(1);
     let mut k = 0usize;
     let outcome = closed_loop::run(
         &mut session,
-        &mut plant,
+        plant.as_mut(),
         goal,
         LoopOptions {
             time_limit,
@@ -306,8 +363,8 @@ async fn demo(
                 println!(
                     "t = {:5.1} s  object ({:6.3}, {:6.3})  to goal {:.3} m  v {:.3} m/s  ω {:+.3} rad/s  {:<16}  solve {:6.1} ms  rtt {:6.1} ms",
                     s.time,
-                    s.object[0],
-                    s.object[1],
+                    s.truth.object[0],
+                    s.truth.object[1],
                     s.goal_distance,
                     s.reply.v,
                     s.reply.omega,
@@ -333,9 +390,9 @@ async fn demo(
         outcome.steps.len(),
         outcome.wall_time
     );
-    println!("round trip: {}", outcome.round_trip().brief());
-    println!("server:     {}", outcome.server().brief());
-    println!("solve:      {}", outcome.solve().brief());
+    println!("round trip: {}", brief(&outcome.round_trip()));
+    println!("server:     {}", brief(&outcome.server()));
+    println!("solve:      {}", brief(&outcome.solve()));
     println!(
         "deadline misses {} of {}, dropped observations {}, reconnects {}",
         outcome.deadline_misses(),
@@ -368,24 +425,23 @@ async fn demo(
 #[serde(deny_unknown_fields)]
 struct SimulateInput {
     #[serde(default)]
-    config: Option<ConfigJson>,
+    config: Option<pb::Config>,
     x0: Vec<f64>,
     u: Vec<[f64; 2]>,
     dt: Option<f64>,
 }
 
 async fn simulate(server: String, conn: Conn) -> Result<bool, Failure> {
-    let mut text = String::new();
-    std::io::stdin()
-        .read_to_string(&mut text)
-        .map_err(|e| Failure::Runtime(format!("reading stdin: {e}")))?;
+    let text = read_stdin()?;
     let input: SimulateInput =
         serde_json::from_str(&text).map_err(|e| Failure::Usage(format!("invalid input: {e}")))?;
-    let config = match &input.config {
-        Some(c) => c.to_proto()?,
-        None => pb::Config::default(),
-    };
-    let dt = input.dt.unwrap_or_else(|| config::dt(&config));
+    let config = input.config.unwrap_or_default();
+    let dt = input.dt.unwrap_or(
+        config::effective(&config)
+            .map_err(|e| Failure::Usage(format!("config.{e}")))?
+            .mpc
+            .dt,
+    );
     let client = connect(&server, conn.options(3)).await?;
     let reply = client
         .simulate(pb::SimulateRequest {
@@ -414,6 +470,8 @@ async fn run(command: Command, local: Option<String>) -> Result<bool, Failure> {
             time_limit,
             tolerance,
             realtime,
+            plant,
+            realistic,
             config,
             quiet,
             server_log: _,
@@ -423,10 +481,33 @@ async fn run(command: Command, local: Option<String>) -> Result<bool, Failure> {
             let config = load_config(config.as_ref())?;
             let is_local = local.is_some();
             let address = local.or(server).expect("a server address");
+            let plant_settings = if realistic {
+                PlantSettings::realistic(plant, 0)
+            } else {
+                PlantSettings::nominal(plant)
+            };
             demo(
-                address, is_local, goal, svg, time_limit, tolerance, realtime, config, quiet, conn,
+                address,
+                is_local,
+                goal,
+                svg,
+                time_limit,
+                tolerance,
+                realtime,
+                plant_settings,
+                config,
+                quiet,
+                conn,
             )
             .await
+        }
+        Command::Config => {
+            let text = read_stdin()?;
+            let text = if text.trim().is_empty() { "{}" } else { &text };
+            let c = freepush_config::Config::from_json(text)
+                .map_err(|e| Failure::Usage(e.to_string()))?;
+            print_text(&c.to_json_pretty())?;
+            Ok(true)
         }
         Command::Plan {
             server,
@@ -435,9 +516,14 @@ async fn run(command: Command, local: Option<String>) -> Result<bool, Failure> {
             conn,
         } => {
             let config = load_config(config.as_ref())?;
-            let model = config::model(&config);
+            let model = config::effective(&config)?.model();
             let state = [0.0; freepush_model::NX];
             let g = relative_goal(&model, &state, goal.goal_distance, goal.goal_bearing_deg);
+            let g = pb::Goal {
+                x: g[0],
+                y: g[1],
+                theta: g[2],
+            };
             let client = connect(&server, conn.options(3)).await?;
             let reply = client.plan_from(config, &state, g).await?;
             print_json(&json::plan_reply(&reply))?;
@@ -470,6 +556,7 @@ async fn run(command: Command, local: Option<String>) -> Result<bool, Failure> {
             rate,
             duration,
             goal_distance,
+            plant,
             ramp_up_s,
             config,
             json,
@@ -492,6 +579,7 @@ async fn run(command: Command, local: Option<String>) -> Result<bool, Failure> {
                     goal_distance,
                     ramp_up: Duration::from_secs_f64(ramp_up_s),
                     config,
+                    plant,
                 },
             )
             .await;
@@ -511,9 +599,9 @@ async fn run(command: Command, local: Option<String>) -> Result<bool, Failure> {
                     "observations {}, replies {} (unanswered {}), goals reached {}",
                     report.observations, report.replies, report.unanswered, report.goals_reached
                 );
-                println!("round trip: {}", report.round_trip_ms.brief());
-                println!("server:     {}", report.server_ms.brief());
-                println!("solve:      {}", report.solve_ms.brief());
+                println!("round trip: {}", brief(&report.round_trip_ms));
+                println!("server:     {}", brief(&report.server_ms));
+                println!("solve:      {}", brief(&report.solve_ms));
                 println!(
                     "deadline misses {}, dropped observations {}, errors {}",
                     report.deadline_misses, report.dropped_observations, report.errors

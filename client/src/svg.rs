@@ -56,8 +56,8 @@ fn box_corners(model: &Model, p: [f64; 3]) -> [[f64; 2]; 4] {
 pub fn render(outcome: &LoopOutcome, model: &Model, tolerance: f64, title: &str) -> String {
     let goal = [outcome.goal.x, outcome.goal.y];
     // Every state visited, including the final one.
-    let mut states: Vec<_> = outcome.steps.iter().map(|s| (s.time, s.state)).collect();
-    states.push((outcome.sim_time, outcome.final_state));
+    let mut states: Vec<_> = outcome.steps.iter().map(|s| (s.time, s.truth)).collect();
+    states.push((outcome.sim_time, outcome.final_truth));
     let r = model.robot.radius;
 
     // Bounds of everything drawn.
@@ -68,9 +68,9 @@ pub fn render(outcome: &LoopOutcome, model: &Model, tolerance: f64, title: &str)
         y0 = y0.min(y - pad);
         y1 = y1.max(y + pad);
     };
-    for (_, x) in &states {
-        grow(x[0], x[1], r);
-        for c in box_corners(model, model.object_pose(x)) {
+    for (_, o) in &states {
+        grow(o.robot[0], o.robot[1], r);
+        for c in box_corners(model, o.object) {
             grow(c[0], c[1], 0.0);
         }
     }
@@ -179,12 +179,13 @@ pub fn render(outcome: &LoopOutcome, model: &Model, tolerance: f64, title: &str)
     };
     let every = ((1.0 / dt).round() as usize).max(1);
     let last = states.len() - 1;
-    for (k, (_, x)) in states.iter().enumerate() {
+    for (k, (_, o)) in states.iter().enumerate() {
         if k % every != 0 && k != last {
             continue;
         }
         let final_pose = k == last;
-        let corners = box_corners(model, model.object_pose(x));
+        let corners = box_corners(model, o.object);
+        let x = &o.robot;
         let pts: Vec<String> = corners
             .iter()
             .map(|c| format!("{:.1},{:.1}", px(c[0]), py(c[1])))
@@ -219,14 +220,11 @@ pub fn render(outcome: &LoopOutcome, model: &Model, tolerance: f64, title: &str)
     // Trajectories.
     let robot_path: Vec<String> = states
         .iter()
-        .map(|(_, x)| format!("{:.1},{:.1}", px(x[0]), py(x[1])))
+        .map(|(_, o)| format!("{:.1},{:.1}", px(o.robot[0]), py(o.robot[1])))
         .collect();
     let object_path: Vec<String> = states
         .iter()
-        .map(|(_, x)| {
-            let p = model.object_pose(x);
-            format!("{:.1},{:.1}", px(p[0]), py(p[1]))
-        })
+        .map(|(_, o)| format!("{:.1},{:.1}", px(o.object[0]), py(o.object[1])))
         .collect();
     let _ = writeln!(
         s,
@@ -392,14 +390,15 @@ fn escape(text: &str) -> String {
 mod tests {
     use super::*;
     use crate::closed_loop::StepRecord;
-    use crate::plant::Plant;
-    use freepush_model::{ObjectParams, RobotParams};
+    use freepush_model::{ObjectParams, RobotParams, NX};
+    use freepush_plant::model::ModelPlant;
+    use freepush_plant::Plant;
     use freepush_proto::v1 as pb;
 
     #[test]
     fn renders_a_well_formed_picture() {
         let model = Model::new(RobotParams::default(), ObjectParams::default());
-        let mut plant = Plant::at_origin(model, 0.1);
+        let mut plant = ModelPlant::new(model, [0.0; NX], 0.1);
         let mut steps = Vec::new();
         for k in 0..25 {
             let reply = pb::ControlReply {
@@ -409,9 +408,8 @@ mod tests {
                 ..Default::default()
             };
             steps.push(StepRecord {
-                time: plant.time,
-                state: plant.state,
-                object: plant.object_pose(),
+                time: plant.time(),
+                truth: plant.observe(),
                 goal_distance: 1.0,
                 reply,
                 round_trip_ms: 1.0,
@@ -421,8 +419,8 @@ mod tests {
         let outcome = LoopOutcome {
             reached: false,
             final_error: 1.0,
-            sim_time: plant.time,
-            final_state: plant.state,
+            sim_time: plant.time(),
+            final_truth: plant.observe(),
             goal: pb::Goal {
                 x: 1.5,
                 y: 0.5,

@@ -1,62 +1,53 @@
-//! The offline subcommands of `freepush-server`: `simulate`, `plan`,
-//! `bench` and `demo`. JSON in on stdin, JSON out on stdout; bad input is
-//! one line on stderr naming the field, with exit code 2.
+//! The offline subcommands of `freepush-server`: `config`, `simulate`,
+//! `plan`, `bench` and `demo`. JSON in on stdin, JSON out on stdout; bad
+//! input is one line on stderr naming the field, with exit code 2.
 
 use std::io::Read;
 use std::time::Duration;
 
+use freepush_config::ProtoDefaults;
 use freepush_model::{Control, State};
+use freepush_plant::{Plant, PlantKind, PlantSettings};
+use freepush_proto::latency::{Counts, Latencies};
+use freepush_proto::v1 as pb;
 use serde::{Deserialize, Serialize};
 
 use crate::controller::{Controller, StepOutput};
-use crate::sim::{run, Plant, RunLimits, RunOutcome, Scenario};
+pub use crate::error::CliError;
+use crate::sim::{run, RunLimits, RunOutcome, Scenario};
 use crate::Config;
 
-/// A failure of a command, with the exit code it maps to.
-#[derive(Debug, thiserror::Error)]
-pub enum CliError {
-    /// Bad input: exit code 2.
-    #[error("{0}")]
-    Input(String),
-    /// Anything else: exit code 1.
-    #[error("{0}")]
-    Runtime(String),
-}
-
-impl CliError {
-    pub fn exit_code(&self) -> i32 {
-        match self {
-            CliError::Input(_) => 2,
-            CliError::Runtime(_) => 1,
-        }
-    }
-}
-
-fn read_stdin_json<T: for<'de> Deserialize<'de>>() -> Result<T, CliError> {
+fn read_stdin() -> Result<String, CliError> {
     let mut text = String::new();
     std::io::stdin()
         .read_to_string(&mut text)
         .map_err(|e| CliError::Runtime(format!("reading stdin: {e}")))?;
-    parse_json(&text)
+    Ok(text)
+}
+
+fn read_stdin_json<T: for<'de> Deserialize<'de>>() -> Result<T, CliError> {
+    parse_json(&read_stdin()?)
 }
 
 /// Parses JSON, naming the path of a bad or unknown field.
 pub fn parse_json<T: for<'de> Deserialize<'de>>(text: &str) -> Result<T, CliError> {
     let de = &mut serde_json::Deserializer::from_str(text);
     serde_path_to_error::deserialize(de).map_err(|e| {
-        let path = e.path().to_string();
-        let inner = e.into_inner();
-        if path == "." || path.is_empty() {
-            CliError::Input(format!("invalid input: {inner}"))
+        let e = freepush_config::json_error(e);
+        if e.field.is_empty() {
+            CliError::Input(format!("invalid input: {}", e.reason))
         } else {
-            CliError::Input(format!("{path}: {inner}"))
+            CliError::Input(e.to_string())
         }
     })
 }
 
 fn print_json<T: Serialize>(value: &T) -> Result<(), CliError> {
+    print_text(&serde_json::to_string(value).map_err(|e| CliError::Runtime(e.to_string()))?)
+}
+
+fn print_text(text: &str) -> Result<(), CliError> {
     use std::io::Write;
-    let text = serde_json::to_string(value).map_err(|e| CliError::Runtime(e.to_string()))?;
     let mut out = std::io::stdout().lock();
     match writeln!(out, "{text}").and_then(|()| out.flush()) {
         // A closed pipe (`| head`) is the reader's choice, not a failure.
@@ -67,10 +58,9 @@ fn print_json<T: Serialize>(value: &T) -> Result<(), CliError> {
     }
 }
 
-fn check_config(config: &Config, prefix: &str) -> Result<(), CliError> {
-    config
-        .validate()
-        .map_err(|e| CliError::Input(format!("{prefix}{}: {}", e.field, e.reason)))
+/// The checked configuration of a partial `config` field.
+fn resolve(config: Option<&pb::Config>, prefix: &str) -> Result<Config, CliError> {
+    Config::from_proto(config, &ProtoDefaults::default()).map_err(|e| CliError::field(e, prefix))
 }
 
 fn check_finite(field: &str, values: &[f64]) -> Result<(), CliError> {
@@ -80,11 +70,20 @@ fn check_finite(field: &str, values: &[f64]) -> Result<(), CliError> {
     }
 }
 
+/// `config`: a partial configuration on stdin, the complete effective one
+/// (every default filled in) on stdout.
+pub fn config() -> Result<(), CliError> {
+    let text = read_stdin()?;
+    let text = if text.trim().is_empty() { "{}" } else { &text };
+    let config = Config::from_json(text).map_err(|e| CliError::field(e, ""))?;
+    print_text(&config.to_json_pretty())
+}
+
 #[derive(Deserialize)]
 #[serde(deny_unknown_fields)]
 struct SimulateInput {
     #[serde(default)]
-    config: Config,
+    config: Option<pb::Config>,
     x0: State,
     u: Vec<Control>,
     /// Defaults to the configuration's `mpc.dt`.
@@ -96,38 +95,30 @@ struct SimulateOutput {
     x: Vec<State>,
 }
 
-/// Relative tolerance of the adaptive integrator used by `simulate`.
-pub const SIMULATE_TOLERANCE: f64 = 1e-12;
-
 /// `simulate`: the states after each control, integrated accurately.
 pub fn simulate() -> Result<(), CliError> {
     let input: SimulateInput = read_stdin_json()?;
-    check_config(&input.config, "config.")?;
+    let config = resolve(input.config.as_ref(), "config")?;
     check_finite("x0", &input.x0)?;
     for (k, u) in input.u.iter().enumerate() {
         check_finite(&format!("u[{k}]"), u)?;
     }
-    let dt = input.dt.unwrap_or(input.config.mpc.dt);
+    let dt = input.dt.unwrap_or(config.mpc.dt);
     if !(dt.is_finite() && dt > 0.0) {
         return Err(CliError::Input(format!(
             "dt: must be finite and > 0, got {dt}"
         )));
     }
-    let model = input.config.model();
-    let mut x = input.x0;
-    let mut out = Vec::with_capacity(input.u.len());
-    for u in &input.u {
-        x = model.integrate(&x, u, dt, SIMULATE_TOLERANCE);
-        out.push(x);
-    }
-    print_json(&SimulateOutput { x: out })
+    print_json(&SimulateOutput {
+        x: config.model().simulate(&input.x0, &input.u, dt),
+    })
 }
 
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
 struct PlanInput {
     #[serde(default)]
-    config: Config,
+    config: Option<pb::Config>,
     state: State,
     goal: [f64; 3],
 }
@@ -152,19 +143,6 @@ struct PlanOutput {
     plan: PlanJson,
 }
 
-/// Snake-case name of a solver status, as in JSON output.
-pub fn status_name(status: crate::Status) -> &'static str {
-    use crate::Status::*;
-    match status {
-        Converged => "converged",
-        Acceptable => "acceptable",
-        DeadlineReached => "deadline_reached",
-        IterationLimit => "iteration_limit",
-        Infeasible => "infeasible",
-        Failed => "failed",
-    }
-}
-
 fn source_name(source: crate::CommandSource) -> &'static str {
     match source {
         crate::CommandSource::Plan => "plan",
@@ -176,18 +154,17 @@ fn source_name(source: crate::CommandSource) -> &'static str {
 /// `plan`: one cold-started solve.
 pub fn plan() -> Result<(), CliError> {
     let input: PlanInput = read_stdin_json()?;
-    check_config(&input.config, "config.")?;
+    let config = resolve(input.config.as_ref(), "config")?;
     check_finite("state", &input.state)?;
     check_finite("goal", &input.goal)?;
-    let mut controller =
-        Controller::new(input.config).map_err(|e| CliError::Runtime(e.to_string()))?;
+    let mut controller = Controller::new(config).map_err(|e| CliError::Runtime(e.to_string()))?;
     let out: StepOutput = controller
         .step(&input.state, input.goal)
         .map_err(|e| CliError::Runtime(e.to_string()))?;
     print_json(&PlanOutput {
         v: out.command.v,
         omega: out.command.omega,
-        status: status_name(out.status).into(),
+        status: out.status.as_str().into(),
         source: source_name(out.source).into(),
         iterations: out.iterations,
         solves: out.solves,
@@ -203,15 +180,6 @@ pub fn plan() -> Result<(), CliError> {
             u: out.plan.controls,
         },
     })
-}
-
-/// Nearest-rank percentile of sorted values.
-fn percentile(sorted: &[f64], p: f64) -> f64 {
-    if sorted.is_empty() {
-        return f64::NAN;
-    }
-    let rank = ((p / 100.0) * sorted.len() as f64).ceil() as usize;
-    sorted[rank.clamp(1, sorted.len()) - 1]
 }
 
 #[derive(Serialize, Clone, Copy)]
@@ -231,10 +199,18 @@ pub struct Iterations {
 #[derive(Serialize)]
 pub struct ScenarioReport {
     pub name: String,
+    /// `physics` or `model`.
+    pub plant: String,
+    /// `nominal` (perfect sensing, the controller's parameters) or
+    /// `realistic` (pose noise, no twist, one period of delay, mass and
+    /// friction drawn ±20 %).
+    pub rows: String,
     pub reached: bool,
     pub final_error_m: f64,
     pub sim_time_s: f64,
-    /// Control steps, each one warm-started MPC step.
+    /// Time to the goal over the straight-line time at v_max.
+    pub time_ratio: f64,
+    /// Control steps.
     pub solves: usize,
     /// Ipopt solves in all (restarts make more than one per step).
     pub ipopt_solves: u64,
@@ -245,6 +221,9 @@ pub struct ScenarioReport {
     pub iterations: Iterations,
     /// Solver wall time of the first, cold step, ms.
     pub cold_solve_ms: f64,
+    /// Longest observation-to-command time of any step, ms (what the
+    /// service reports as `server_time_us`, less transport).
+    pub max_server_time_ms: f64,
 }
 
 #[derive(Serialize)]
@@ -260,26 +239,22 @@ fn ms(d: Duration) -> f64 {
     d.as_secs_f64() * 1e3
 }
 
-pub fn report_of(out: &RunOutcome) -> ScenarioReport {
-    let mut warm: Vec<f64> = out
-        .steps
-        .iter()
-        .skip(1)
-        .map(|s| ms(s.output.solve_time))
-        .collect();
-    warm.sort_by(f64::total_cmp);
-    let mut iters: Vec<f64> = out
-        .steps
-        .iter()
-        .skip(1)
-        .map(|s| s.output.iterations as f64)
-        .collect();
-    iters.sort_by(f64::total_cmp);
+/// The figures of one run; `v_max` and `distance` give the time ratio.
+pub fn report_of(out: &RunOutcome, row: &Row, distance: f64, v_max: f64) -> ScenarioReport {
+    let mut warm = Latencies::new();
+    let mut iters = Counts::default();
+    for s in out.steps.iter().skip(1) {
+        warm.record(s.output.solve_time);
+        iters.record(u64::from(s.output.iterations));
+    }
     ScenarioReport {
         name: out.name.clone(),
+        plant: row.plant.as_str().into(),
+        rows: row.rows().into(),
         reached: out.reached,
         final_error_m: out.final_error,
         sim_time_s: out.sim_time,
+        time_ratio: out.sim_time / (distance / v_max),
         solves: out.steps.len(),
         ipopt_solves: out.steps.iter().map(|s| s.output.solves as u64).sum(),
         deadline_misses: out
@@ -293,35 +268,38 @@ pub fn report_of(out: &RunOutcome) -> ScenarioReport {
             .filter(|s| s.output.source != crate::CommandSource::Plan)
             .count(),
         solve_ms: Latency {
-            p50: percentile(&warm, 50.0),
-            p90: percentile(&warm, 90.0),
-            p99: percentile(&warm, 99.0),
-            max: warm.last().copied().unwrap_or(f64::NAN),
+            p50: warm.quantile_ms(0.50),
+            p90: warm.quantile_ms(0.90),
+            p99: warm.quantile_ms(0.99),
+            max: warm.quantile_ms(1.0),
         },
         iterations: Iterations {
-            p50: percentile(&iters, 50.0),
-            max: iters.last().copied().unwrap_or(f64::NAN),
+            p50: iters.quantile(0.5),
+            max: iters.max(),
         },
         cold_solve_ms: out
             .steps
             .first()
             .map(|s| ms(s.output.solve_time))
             .unwrap_or(f64::NAN),
+        max_server_time_ms: out
+            .steps
+            .iter()
+            .map(|s| ms(s.step_time))
+            .fold(0.0, f64::max),
     }
 }
 
-/// Loads a configuration file (JSON), or the defaults.
+/// Loads a configuration file (partial JSON), or the defaults.
 pub fn load_config(path: Option<&std::path::Path>) -> Result<Config, CliError> {
-    let config = match path {
-        None => Config::default(),
+    match path {
+        None => Ok(Config::default()),
         Some(p) => {
             let text = std::fs::read_to_string(p)
                 .map_err(|e| CliError::Input(format!("{}: {e}", p.display())))?;
-            parse_json(&text)?
+            Config::from_json(&text).map_err(|e| CliError::Input(format!("{}: {e}", p.display())))
         }
-    };
-    check_config(&config, "")?;
-    Ok(config)
+    }
 }
 
 fn select_scenarios(config: &Config, names: &[String]) -> Result<Vec<Scenario>, CliError> {
@@ -343,31 +321,99 @@ fn select_scenarios(config: &Config, names: &[String]) -> Result<Vec<Scenario>, 
         .collect()
 }
 
-/// `bench`: the reference scenarios in closed loop, with latency figures.
-pub fn bench(config: Config, names: &[String], json: bool) -> Result<(), CliError> {
+/// One row set of the bench: a plant, with nominal or realistic sensing
+/// and parameters.
+#[derive(Debug, Clone)]
+pub struct Row {
+    pub plant: PlantKind,
+    pub realistic: bool,
+}
+
+impl Row {
+    fn rows(&self) -> &'static str {
+        if self.realistic {
+            "realistic"
+        } else {
+            "nominal"
+        }
+    }
+
+    /// The plant of scenario number `index`: the true box differs from the
+    /// controller's by a draw of ±20 % mass and friction in realistic rows
+    /// (seeded by the index, so every build and run sees the same boxes).
+    fn plant(
+        &self,
+        config: &Config,
+        scenario: &Scenario,
+        index: usize,
+    ) -> Result<Box<dyn Plant>, CliError> {
+        let settings = if self.realistic {
+            PlantSettings::realistic(self.plant, index as u64)
+        } else {
+            PlantSettings::nominal(self.plant)
+        };
+        settings
+            .build(
+                &config.robot,
+                &config.object,
+                &scenario.start,
+                config.mpc.dt,
+            )
+            .map_err(|e| CliError::field(e, "plant"))
+    }
+}
+
+/// Rows of `bench`: every plant asked for, each nominal and realistic.
+pub fn rows(plants: &[PlantKind], realistic: Option<bool>) -> Vec<Row> {
+    let mut out = Vec::new();
+    for &plant in plants {
+        for r in [false, true] {
+            if realistic.is_none_or(|want| want == r) {
+                out.push(Row {
+                    plant,
+                    realistic: r,
+                });
+            }
+        }
+    }
+    out
+}
+
+/// `bench`: the reference scenarios in closed loop on each row set, with
+/// latency figures.
+pub fn bench(config: Config, rows: &[Row], names: &[String], json: bool) -> Result<(), CliError> {
     let scenarios = select_scenarios(&config, names)?;
-    let plant = Plant::new(config.model());
+    let model = config.model();
     let mut controller =
         Controller::new(config.clone()).map_err(|e| CliError::Runtime(e.to_string()))?;
     let mut reports = Vec::new();
-    for scenario in &scenarios {
-        if !json {
-            eprintln!("running {} …", scenario.name);
+    let mut cold = Latencies::new();
+    for row in rows {
+        for (index, scenario) in scenarios.iter().enumerate() {
+            if !json {
+                eprintln!(
+                    "running {} on the {} plant ({}) …",
+                    scenario.name,
+                    row.plant.as_str(),
+                    row.rows()
+                );
+            }
+            let mut plant = row.plant(&config, scenario, index)?;
+            let out = run(
+                &mut controller,
+                plant.as_mut(),
+                scenario,
+                RunLimits::default(),
+                |_, _| {},
+            )
+            .map_err(|e| CliError::Runtime(e.to_string()))?;
+            let report = report_of(&out, row, scenario.distance(&model), config.robot.v_max);
+            cold.record_ms(report.cold_solve_ms);
+            reports.push(report);
         }
-        let out = run(
-            &mut controller,
-            &plant,
-            scenario,
-            RunLimits::default(),
-            |_, _| {},
-        )
-        .map_err(|e| CliError::Runtime(e.to_string()))?;
-        reports.push(report_of(&out));
     }
-    let mut cold: Vec<f64> = reports.iter().map(|r| r.cold_solve_ms).collect();
-    cold.sort_by(f64::total_cmp);
     let report = BenchReport {
-        cold_solve_ms: percentile(&cold, 50.0),
+        cold_solve_ms: cold.quantile_ms(0.5),
         scenarios: reports,
         horizon: config.mpc.horizon,
         hessian: config.mpc.hessian,
@@ -380,35 +426,41 @@ pub fn bench(config: Config, names: &[String], json: bool) -> Result<(), CliErro
         report.horizon, report.hessian
     );
     println!(
-        "{:28} {:>7} {:>8} {:>7} {:>6} {:>6} {:>6} {:>6} {:>6} {:>6} {:>5} {:>5}",
+        "{:28} {:>7} {:>9} {:>7} {:>8} {:>7} {:>6} {:>6} {:>6} {:>6} {:>6} {:>6} {:>5} {:>5} {:>7}",
         "scenario",
+        "plant",
+        "rows",
         "reached",
         "error_m",
         "time_s",
+        "ratio",
         "steps",
         "p50",
-        "p90",
         "p99",
         "max",
         "it_p50",
         "it_mx",
-        "miss"
+        "miss",
+        "srv_max"
     );
     for r in &report.scenarios {
         println!(
-            "{:28} {:>7} {:>8.3} {:>7.1} {:>6} {:>6.2} {:>6.2} {:>6.2} {:>6.2} {:>6} {:>5} {:>5}",
+            "{:28} {:>7} {:>9} {:>7} {:>8.3} {:>7.1} {:>6.2} {:>6} {:>6.2} {:>6.2} {:>6.2} {:>6} {:>5} {:>5} {:>7.1}",
             r.name,
+            r.plant,
+            r.rows,
             r.reached,
             r.final_error_m,
             r.sim_time_s,
+            r.time_ratio,
             r.solves,
             r.solve_ms.p50,
-            r.solve_ms.p90,
             r.solve_ms.p99,
             r.solve_ms.max,
             r.iterations.p50,
             r.iterations.max,
-            r.deadline_misses
+            r.deadline_misses,
+            r.max_server_time_ms
         );
     }
     println!(
@@ -418,15 +470,18 @@ pub fn bench(config: Config, names: &[String], json: bool) -> Result<(), CliErro
     Ok(())
 }
 
-/// `demo`: one closed-loop scenario, with progress and the outcome.
-pub fn demo(config: Config, scenario: &str) -> Result<bool, CliError> {
+/// `demo`: one closed-loop scenario on `row`'s plant, with progress and
+/// the outcome.
+pub fn demo(config: Config, row: &Row, scenario: &str) -> Result<bool, CliError> {
     let scenario = select_scenarios(&config, &[scenario.to_string()])?.remove(0);
-    let plant = Plant::new(config.model());
+    let mut plant = row.plant(&config, &scenario, 0)?;
     let mut controller =
         Controller::new(config.clone()).map_err(|e| CliError::Runtime(e.to_string()))?;
     println!(
-        "demo `{}`: push the {:.3} x {:.3} m box to ({:.2}, {:.2}); MPC N = {}, dt = {} s",
+        "demo `{}` on the {} plant ({}): push the {:.3} x {:.3} m box to ({:.2}, {:.2}); MPC N = {}, dt = {} s",
         scenario.name,
+        row.plant.as_str(),
+        row.rows(),
         config.object.depth,
         config.object.width,
         scenario.goal[0],
@@ -436,7 +491,7 @@ pub fn demo(config: Config, scenario: &str) -> Result<bool, CliError> {
     );
     let limits = RunLimits::default();
     let steps_per_report = (1.0 / config.mpc.dt).round().max(1.0) as usize;
-    let out = run(&mut controller, &plant, &scenario, limits, |r, error| {
+    let out = run(&mut controller, plant.as_mut(), &scenario, limits, |r, error| {
         let k = (r.time / config.mpc.dt).round() as usize;
         if k.is_multiple_of(steps_per_report) {
             println!(
@@ -448,18 +503,24 @@ pub fn demo(config: Config, scenario: &str) -> Result<bool, CliError> {
                 r.output.command.v,
                 r.output.command.omega,
                 r.push_force(),
-                status_name(r.output.status),
+                r.output.status,
                 ms(r.output.solve_time)
             );
         }
     })
     .map_err(|e| CliError::Runtime(e.to_string()))?;
-    let report = report_of(&out);
+    let report = report_of(
+        &out,
+        row,
+        scenario.distance(&config.model()),
+        config.robot.v_max,
+    );
     println!(
-        "{}: final error {:.3} m after {:.1} s simulated; {} steps, warm solve p50 {:.2} ms, p99 {:.2} ms, max {:.2} ms; {} deadline misses",
+        "{}: final error {:.3} m after {:.1} s simulated (time ratio {:.2}); {} steps, warm solve p50 {:.2} ms, p99 {:.2} ms, max {:.2} ms; {} deadline misses",
         if out.reached { "REACHED" } else { "NOT REACHED" },
         out.final_error,
         out.sim_time,
+        report.time_ratio,
         report.solves,
         report.solve_ms.p50,
         report.solve_ms.p99,
@@ -474,16 +535,6 @@ mod tests {
     use super::*;
 
     #[test]
-    fn percentiles_use_nearest_rank() {
-        let v: Vec<f64> = (1..=100).map(f64::from).collect();
-        assert_eq!(percentile(&v, 50.0), 50.0);
-        assert_eq!(percentile(&v, 99.0), 99.0);
-        assert_eq!(percentile(&v, 100.0), 100.0);
-        assert_eq!(percentile(&[3.0], 90.0), 3.0);
-        assert!(percentile(&[], 50.0).is_nan());
-    }
-
-    #[test]
     fn json_errors_name_the_field_path() {
         let e = parse_json::<PlanInput>(
             r#"{"config": {"mpc": {"horizn": 3}}, "state": [0,0,0,0,0,0,0,0,0], "goal": [1,0,0]}"#,
@@ -494,5 +545,21 @@ mod tests {
         let e = parse_json::<PlanInput>(r#"{"state": [0,0], "goal": [1,0,0]}"#).unwrap_err();
         assert!(e.to_string().starts_with("state"), "{e}");
         assert_eq!(e.exit_code(), 2);
+    }
+
+    #[test]
+    fn rows_cover_each_plant_nominal_then_realistic() {
+        let r = rows(&[PlantKind::Physics, PlantKind::Model], None);
+        let names: Vec<_> = r.iter().map(|r| (r.plant.as_str(), r.rows())).collect();
+        assert_eq!(
+            names,
+            [
+                ("physics", "nominal"),
+                ("physics", "realistic"),
+                ("model", "nominal"),
+                ("model", "realistic")
+            ]
+        );
+        assert_eq!(rows(&[PlantKind::Model], Some(true)).len(), 1);
     }
 }

@@ -1,9 +1,11 @@
-//! The freepush server library: MPC settings, the free-pushing OCP for
-//! Ipopt, the warm-started controller, and the closed-loop simulation used
-//! by tests, benchmarks and the demo.
+//! The freepush server library: the free-pushing OCP for Ipopt, the
+//! warm-started controller, the closed-loop runs used by tests, benchmarks
+//! and the demo, the offline command line and the gRPC service. Settings
+//! come from `freepush-config`, plants from `freepush-plant`.
 
-pub mod config;
+pub use freepush_config as config;
 pub mod controller;
+pub mod error;
 pub mod ocp;
 pub mod sim;
 

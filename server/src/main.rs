@@ -1,10 +1,11 @@
 //! `freepush-server`: the gRPC MPC service (`serve`, the default) and the
-//! offline commands `simulate`, `plan`, `bench` and `demo`.
+//! offline commands `config`, `simulate`, `plan`, `bench` and `demo`.
 
 use std::path::PathBuf;
 use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
+use freepush_plant::PlantKind;
 use freepush_server::cli::{self, CliError};
 
 #[derive(Parser)]
@@ -22,6 +23,9 @@ struct Cli {
 enum Command {
     /// Serve the gRPC API (the default when no subcommand is given).
     Serve(freepush_server::service::ServeArgs),
+    /// Print the effective configuration: a partial configuration JSON on
+    /// stdin, the complete one with every default filled in on stdout.
+    Config,
     /// Roll the model forward: JSON {"config", "x0", "u", "dt"} on stdin, {"x"} on stdout.
     Simulate,
     /// One cold-started MPC solve: JSON {"config", "state", "goal"} on stdin.
@@ -37,12 +41,28 @@ enum Command {
         /// Run only these scenarios (repeatable).
         #[arg(long = "scenario")]
         scenarios: Vec<String>,
+        /// Plants to run on (repeatable): physics (rapier3d, Coulomb floor)
+        /// or model (the controller's own model) [default: both].
+        #[arg(long = "plant")]
+        plants: Vec<PlantKind>,
+        /// Only the realistic rows (pose noise, no twist, one period of
+        /// delay, mass and μ ±20 %), or only the nominal ones.
+        #[arg(long, value_parser = ["nominal", "realistic"])]
+        rows: Option<String>,
     },
     /// One closed-loop push in-process, with progress and the outcome.
     Demo {
         /// Scenario name (see `bench`).
         #[arg(long, default_value = "left30_1.5m")]
         scenario: String,
+        /// physics (rapier3d, Coulomb floor) or model. The default stays
+        /// `model` until the controller delivers on the physics plant
+        /// (there it stops 5-10 cm short today; BENCHMARKS.md).
+        #[arg(long, default_value = "model")]
+        plant: PlantKind,
+        /// Realistic sensing and a mismatched box (as the bench's realistic rows).
+        #[arg(long)]
+        realistic: bool,
         /// Configuration file (JSON).
         #[arg(long)]
         config: Option<PathBuf>,
@@ -58,16 +78,40 @@ fn run(cli: Cli) -> Result<bool, CliError> {
             .map(|()| true),
         Some(Command::Serve(args)) => freepush_server::service::serve(args).map(|()| true),
         Some(Command::Worker) => freepush_server::service::worker_main().map(|()| true),
+        Some(Command::Config) => cli::config().map(|()| true),
         Some(Command::Simulate) => cli::simulate().map(|()| true),
         Some(Command::Plan) => cli::plan().map(|()| true),
         Some(Command::Bench {
             json,
             config,
             scenarios,
-        }) => cli::bench(cli::load_config(config.as_deref())?, &scenarios, json).map(|()| true),
-        Some(Command::Demo { scenario, config }) => {
-            cli::demo(cli::load_config(config.as_deref())?, &scenario)
+            plants,
+            rows,
+        }) => {
+            let plants = if plants.is_empty() {
+                PlantKind::ALL.to_vec()
+            } else {
+                plants
+            };
+            let rows = cli::rows(&plants, rows.map(|r| r == "realistic"));
+            cli::bench(
+                cli::load_config(config.as_deref())?,
+                &rows,
+                &scenarios,
+                json,
+            )
+            .map(|()| true)
         }
+        Some(Command::Demo {
+            scenario,
+            config,
+            plant,
+            realistic,
+        }) => cli::demo(
+            cli::load_config(config.as_deref())?,
+            &cli::Row { plant, realistic },
+            &scenario,
+        ),
     }
 }
 

@@ -1,37 +1,19 @@
-//! Closed-loop simulation: a plant that integrates the model finely (its
-//! parameters may differ from the controller's), the 10 Hz loop that runs
-//! a [`Controller`] against it, and the reference scenarios of the paper's
-//! test setup.
+//! Closed-loop runs: the 10 Hz loop that drives a [`Controller`] from what a
+//! [`Plant`] lets a robot observe, and the reference scenarios of the
+//! paper's test setup.
+//!
+//! The controller sees only observations (poses, the robot's `(v, ω)`, the
+//! object twist when the plant's sensing gives one); the state it plans
+//! from is estimated from them exactly as the gRPC service does
+//! ([`freepush_model::Model::estimate`]). Success is judged on the plant's
+//! true object pose.
 
-use freepush_model::{Model, State};
+use std::time::{Duration, Instant};
 
-use crate::controller::{Command, Controller, ControllerError, StepOutput};
+use freepush_model::{ContactEstimate, Model, Observation, State};
+use freepush_plant::Plant;
 
-/// The simulated world: integrates the plant model with RK4 substeps while
-/// the robot's velocity loop tracks each command over one period.
-#[derive(Debug, Clone)]
-pub struct Plant {
-    pub model: Model,
-    /// RK4 substeps per control period. Default 10.
-    pub substeps: usize,
-}
-
-impl Plant {
-    pub fn new(model: Model) -> Self {
-        Self {
-            model,
-            substeps: 10,
-        }
-    }
-
-    /// Advances `dt` under a velocity command: the robot's velocity
-    /// controller applies the constant accelerations that reach the
-    /// commanded `(v, ω)` at the end of the period (MODEL.md section 5).
-    pub fn step(&self, x: &State, cmd: Command, dt: f64) -> State {
-        self.model
-            .track_velocity(x, cmd.v, cmd.omega, dt, self.substeps)
-    }
-}
+use crate::controller::{Controller, ControllerError, StepOutput};
 
 /// A closed-loop task: start state and object goal position.
 #[derive(Debug, Clone, PartialEq)]
@@ -47,24 +29,37 @@ impl Scenario {
     /// origin facing +x, contact offset `d`, φ = 0.
     pub fn relative(name: &str, model: &Model, d: f64, distance: f64, bearing_deg: f64) -> Self {
         let start: State = [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, d, 0.0, 0.0];
-        let p = model.object_pose(&start);
-        let b = bearing_deg.to_radians() + p[2];
         Self {
             name: name.to_string(),
             start,
-            goal: [p[0] + distance * b.cos(), p[1] + distance * b.sin(), 0.0],
+            goal: freepush_plant::relative_goal(model, &start, distance, bearing_deg),
         }
     }
 
-    /// The reference scenarios (issue 2; paper's test box and robot).
+    /// Straight-line distance from the object's start to the goal, m.
+    pub fn distance(&self, model: &Model) -> f64 {
+        let p = model.object_pose(&self.start);
+        (p[0] - self.goal[0]).hypot(p[1] - self.goal[1])
+    }
+
+    /// The reference scenarios: the five of issue 2 and bearings ±45° and
+    /// ±60° at 1.5 m and 2.0 m (paper's test box and robot).
     pub fn reference(model: &Model) -> Vec<Scenario> {
-        vec![
+        let mut all = vec![
             Self::relative("straight_1.5m", model, 0.0, 1.5, 0.0),
             Self::relative("left30_1.5m", model, 0.0, 1.5, 30.0),
             Self::relative("right30_1.5m", model, 0.0, 1.5, -30.0),
             Self::relative("left60_1.0m", model, 0.0, 1.0, 60.0),
             Self::relative("offset_d0.25_straight_1.0m", model, 0.25, 1.0, 0.0),
-        ]
+        ];
+        for distance in [1.5, 2.0] {
+            for bearing in [45.0, -45.0, 60.0, -60.0] {
+                let side = if bearing > 0.0 { "left" } else { "right" };
+                let name = format!("{side}{}_{distance:.1}m", f64::abs(bearing));
+                all.push(Self::relative(&name, model, 0.0, distance, bearing));
+            }
+        }
+        all
     }
 }
 
@@ -80,20 +75,24 @@ pub struct RunLimits {
 impl Default for RunLimits {
     fn default() -> Self {
         Self {
-            tolerance: 0.05,
+            tolerance: freepush_config::SessionSettings::default().goal_tolerance,
             time_limit: 40.0,
         }
     }
 }
 
-/// One control period of a run: the plant's state and what the
-/// controller answered.
+/// One control period of a run: the true object pose, what the
+/// controller was given and what it answered.
 #[derive(Debug, Clone)]
 pub struct StepRecord {
     pub time: f64,
+    /// The state the controller planned from (estimated from the observation).
     pub state: State,
+    /// The plant's true object pose.
     pub object: [f64; 3],
     pub output: StepOutput,
+    /// Observation to command: estimation plus the controller's step.
+    pub step_time: Duration,
 }
 
 impl StepRecord {
@@ -115,43 +114,42 @@ pub struct RunOutcome {
     pub reached: bool,
     pub final_error: f64,
     pub sim_time: f64,
-    pub final_state: State,
+    pub final_object: [f64; 3],
     pub steps: Vec<StepRecord>,
 }
 
 /// Runs `controller` against `plant` at the controller's sampling time
 /// until the object is within `limits.tolerance` of the goal or the time
-/// limit passes. `progress` sees every step.
+/// limit passes. `progress` sees every step and the error after it.
 pub fn run(
     controller: &mut Controller,
-    plant: &Plant,
+    plant: &mut dyn Plant,
     scenario: &Scenario,
     limits: RunLimits,
     mut progress: impl FnMut(&StepRecord, f64),
 ) -> Result<RunOutcome, ControllerError> {
-    let dt = controller.config().mpc.dt;
+    let model = controller.config().model();
     controller.reset();
-    let mut x = scenario.start;
-    let mut t = 0.0;
+    let error_of = |p: [f64; 3]| (p[0] - scenario.goal[0]).hypot(p[1] - scenario.goal[1]);
     let mut steps = Vec::new();
-    let error_of = |x: &State| {
-        let p = plant.model.object_pose(x);
-        (p[0] - scenario.goal[0]).hypot(p[1] - scenario.goal[1])
-    };
-    let mut error = error_of(&x);
-    let mut x_next;
-    while error > limits.tolerance && t < limits.time_limit - 1e-9 {
-        let out = controller.step(&x, scenario.goal)?;
-        x_next = plant.step(&x, out.command, dt);
+    let mut previous: Option<(Observation, ContactEstimate)> = None;
+    let mut error = error_of(plant.object_pose());
+    while error > limits.tolerance && plant.time() < limits.time_limit - 1e-9 {
+        let obs = plant.observe();
+        let started = Instant::now();
+        let estimate = model.estimate(&obs, previous.as_ref().map(|(o, e)| (o, e)));
+        let output = controller.step(&estimate.state, scenario.goal)?;
+        let step_time = started.elapsed();
         let record = StepRecord {
-            time: t,
-            state: x,
-            object: plant.model.object_pose(&x),
-            output: out,
+            time: plant.time(),
+            state: estimate.state,
+            object: plant.object_pose(),
+            output,
+            step_time,
         };
-        x = x_next;
-        t += dt;
-        error = error_of(&x);
+        plant.step(record.output.command.v, record.output.command.omega);
+        previous = Some((obs, estimate));
+        error = error_of(plant.object_pose());
         progress(&record, error);
         steps.push(record);
     }
@@ -159,8 +157,8 @@ pub fn run(
         name: scenario.name.clone(),
         reached: error <= limits.tolerance,
         final_error: error,
-        sim_time: t,
-        final_state: x,
+        sim_time: plant.time(),
+        final_object: plant.object_pose(),
         steps,
     })
 }

@@ -113,12 +113,30 @@ fn bad_input_is_one_line_naming_the_field_with_exit_code_2() {
 #[test]
 fn bench_json_reports_every_field() {
     let v = json(&run(
-        &["bench", "--json", "--scenario", "straight_1.5m"],
+        &[
+            "bench",
+            "--json",
+            "--scenario",
+            "straight_1.5m",
+            "--plant",
+            "model",
+            "--rows",
+            "nominal",
+        ],
         "",
     ));
+    assert_eq!(v["scenarios"].as_array().unwrap().len(), 1);
     let s = &v["scenarios"][0];
     assert_eq!(s["name"], "straight_1.5m");
+    assert_eq!(
+        (&s["plant"], &s["rows"]),
+        (&"model".into(), &"nominal".into())
+    );
     assert_eq!(s["reached"], true);
+    let ratio = s["time_ratio"].as_f64().unwrap();
+    let expected = s["sim_time_s"].as_f64().unwrap() / (1.5 / 0.3);
+    assert!((ratio - expected).abs() < 1e-9, "{ratio} vs {expected}");
+    assert!(s["max_server_time_ms"].as_f64().unwrap() >= s["solve_ms"]["max"].as_f64().unwrap());
     assert!(s["final_error_m"].as_f64().unwrap() <= 0.05);
     for key in ["p50", "p90", "p99", "max"] {
         assert!(s["solve_ms"][key].as_f64().unwrap() > 0.0, "{key}");

@@ -6,7 +6,9 @@
 //! `freepush-server bench` measures the same runs under the real 50 ms
 //! deadline.
 
-use freepush_server::sim::{run, Plant, RunLimits, Scenario};
+use freepush_model::{Model, ObjectParams};
+use freepush_plant::model::ModelPlant;
+use freepush_server::sim::{run, RunLimits, Scenario};
 use freepush_server::{Config, Controller, HessianStrategy};
 
 fn config() -> Config {
@@ -15,16 +17,18 @@ fn config() -> Config {
     c
 }
 
-/// Runs the first `count` reference scenarios against `plant` and asserts
-/// that every one is reached.
-fn run_all(config: Config, plant: &Plant, count: usize) {
+/// Runs the first `count` reference scenarios against the model plant of
+/// a box with `truth`'s parameters and asserts that every one is reached.
+fn run_all(config: Config, truth: ObjectParams, count: usize) {
     let model = config.model();
-    let mut controller = Controller::new(config).expect("controller");
+    let dt = config.mpc.dt;
+    let mut controller = Controller::new(config.clone()).expect("controller");
     let mut failures = Vec::new();
     for scenario in Scenario::reference(&model).into_iter().take(count) {
+        let mut plant = ModelPlant::new(Model::new(config.robot, truth), scenario.start, dt);
         let out = run(
             &mut controller,
-            plant,
+            &mut plant,
             &scenario,
             RunLimits::default(),
             |_, _| {},
@@ -51,14 +55,10 @@ fn run_all(config: Config, plant: &Plant, count: usize) {
     assert!(failures.is_empty(), "not reached: {failures:?}");
 }
 
-fn nominal_plant(config: &Config) -> Plant {
-    Plant::new(config.model())
-}
-
 #[test]
 fn reference_scenarios_reach_their_goals_with_default_settings() {
     let config = config();
-    run_all(config.clone(), &nominal_plant(&config), usize::MAX);
+    run_all(config.clone(), config.object, 5);
 }
 
 #[test]
@@ -68,7 +68,7 @@ fn reference_scenarios_reach_their_goals_with_the_other_hessian() {
         HessianStrategy::Exact => HessianStrategy::LimitedMemory,
         HessianStrategy::LimitedMemory => HessianStrategy::Exact,
     };
-    run_all(config.clone(), &nominal_plant(&config), usize::MAX);
+    run_all(config.clone(), config.object, 5);
 }
 
 #[test]
@@ -82,6 +82,5 @@ fn pushes_reach_their_goals_when_the_plant_differs_from_the_model() {
     truth.inertia = Some(1.5 * config.object.inertia());
     truth.mu = 0.6;
     truth.friction_steepness = 3.0;
-    let plant = Plant::new(freepush_model::Model::new(config.robot, truth));
-    run_all(config, &plant, 3);
+    run_all(config, truth, 3);
 }

@@ -52,6 +52,16 @@ pub fn wrap_angle(a: f64) -> f64 {
 }
 
 impl Model {
+    /// Whether the poses of `estimate` are not the contact the model
+    /// assumes: the robot centre more than `tolerance` behind (or into) the
+    /// pushed face's line, or beyond the face's ends by more than
+    /// `tolerance` (on the face's line but beside the box, nothing is
+    /// pushed).
+    pub fn contact_lost(&self, estimate: &ContactEstimate, tolerance: f64) -> bool {
+        let d = estimate.state[crate::state::ix::D];
+        estimate.separation.abs() > tolerance || d.abs() > self.object.width / 2.0 + tolerance
+    }
+
     /// Contact coordinates `(φ, d, separation)` from the two poses.
     pub fn contact_coordinates(&self, robot: [f64; 3], object: [f64; 3]) -> (f64, f64, f64) {
         let phi = wrap_angle(object[2] - robot[2]);
@@ -113,5 +123,35 @@ impl Model {
             separation,
             rates,
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use crate::{Model, ObjectParams, Observation, RobotParams};
+
+    #[test]
+    fn contact_needs_the_face_under_the_robot() {
+        let m = Model::new(RobotParams::default(), ObjectParams::default());
+        let s = m.object.depth / 2.0 + m.robot.radius;
+        let obs = |y: f64, gap: f64| Observation {
+            time: 0.0,
+            robot: [-gap, y, 0.0],
+            v: 0.0,
+            omega: 0.0,
+            object: [s, 0.0, 0.0],
+            object_twist: None,
+        };
+        let lost = |y, gap| m.contact_lost(&m.estimate(&obs(y, gap), None), 0.05);
+        assert!(!lost(0.0, 0.0));
+        assert!(!lost(0.25, 0.02));
+        assert!(lost(0.0, 0.1), "separated behind the face");
+        // On the face's line but beside the box: 0.5 and 1 m off centre.
+        assert!(lost(0.5, 0.0));
+        assert!(lost(-1.0, 0.0));
+        assert!(
+            !lost(0.3, 0.0),
+            "at the face's end (0.2925 m) within tolerance"
+        );
     }
 }

@@ -43,14 +43,13 @@ impl From<WorkerError> for tonic::Status {
                 kind: wire::FailureKind::InvalidArgument,
                 field,
                 message,
-            } => super::convert::FieldError::new(
+            } => super::convert::invalid_argument(freepush_model::ParamError::new(
                 format!("config.{field}"),
                 message
                     .strip_prefix(&format!("{field}: "))
                     .unwrap_or(&message)
                     .to_string(),
-            )
-            .into(),
+            )),
             WorkerError::Failed { message, .. } => tonic::Status::internal(message),
         }
     }

@@ -21,6 +21,8 @@ use freepush_proto::v1 as pb;
 use tokio::sync::{mpsc, watch, Notify};
 use tonic::{Status, Streaming};
 
+use freepush_model::ParamError;
+
 use super::convert::{self, SessionSetup};
 use super::pool::{lock, Pin};
 use super::protocol::{self as wire, request, response};
@@ -36,7 +38,7 @@ pub struct SessionPermit(pub Arc<Ctx>);
 
 impl Drop for SessionPermit {
     fn drop(&mut self) {
-        self.0.active_streams.fetch_sub(1, Ordering::SeqCst);
+        self.0.active_streams.close();
     }
 }
 
@@ -100,7 +102,7 @@ pub async fn run(
             Ok(s) => s,
             Err(e) => {
                 tracing::info!(error = %e, "session refused: invalid config");
-                let _ = out.send(Err(e.into())).await;
+                let _ = out.send(Err(convert::invalid_argument(e))).await;
                 return;
             }
         },
@@ -119,11 +121,10 @@ pub async fn run(
         }
         Ok(Some(pb::ControlRequest { msg: None })) => {
             let _ = out
-                .send(Err(convert::FieldError::new(
+                .send(Err(convert::invalid_argument(ParamError::new(
                     "msg",
                     "one of config, observation or goal is required",
-                )
-                .into()))
+                ))))
                 .await;
             return;
         }
@@ -150,6 +151,8 @@ pub async fn run(
         }
     };
     ctx.stats.session_opened(id, &setup.name, pin.worker());
+    // The stats entry goes with the task, however it ends (a panic too).
+    let _books = StatsEntry(&ctx, id);
     tracing::info!(
         session = id,
         name = %setup.name,
@@ -187,9 +190,17 @@ pub async fn run(
             let _ = out.send(Err(status)).await;
         }
     }
-    ctx.stats.session_closed(id);
     drop(pin);
     drop(permit);
+}
+
+/// A live session's entry in the statistics, removed on drop.
+struct StatsEntry<'a>(&'a Ctx, u64);
+
+impl Drop for StatsEntry<'_> {
+    fn drop(&mut self) {
+        self.0.stats.session_closed(self.1);
+    }
 }
 
 async fn read_loop(
@@ -218,7 +229,7 @@ async fn read_loop(
                 let checked = match convert::observation(&o) {
                     Ok(c) => c,
                     Err(e) => {
-                        inbox.fail(e.into());
+                        inbox.fail(convert::invalid_argument(e));
                         return;
                     }
                 };
@@ -243,7 +254,7 @@ async fn read_loop(
             Some(pb::control_request::Msg::Goal(g)) => match convert::goal(&g) {
                 Ok(g) => lock(&inbox.slot).goal = g.0,
                 Err(e) => {
-                    inbox.fail(e.into());
+                    inbox.fail(convert::invalid_argument(e));
                     return;
                 }
             },
@@ -254,13 +265,10 @@ async fn read_loop(
                 return;
             }
             None => {
-                inbox.fail(
-                    convert::FieldError::new(
-                        "msg",
-                        "one of config, observation or goal is required",
-                    )
-                    .into(),
-                );
+                inbox.fail(convert::invalid_argument(ParamError::new(
+                    "msg",
+                    "one of config, observation or goal is required",
+                )));
                 return;
             }
         }
@@ -354,8 +362,11 @@ async fn answer(
     let object = p.observation.object;
     let goal_distance = (object[0] - goal[0]).hypot(object[1] - goal[1]);
     let separation = p.estimate.separation;
-    let contact_lost = separation.abs() > setup.contact_tolerance;
-    let goal_reached = goal_distance <= setup.goal_tolerance;
+    let contact_lost = setup
+        .config
+        .model()
+        .contact_lost(&p.estimate, setup.settings.contact_tolerance);
+    let goal_reached = goal_distance <= setup.settings.goal_tolerance;
     let mut reply = pb::ControlReply {
         seq: p.seq,
         goal_distance,
@@ -386,7 +397,7 @@ async fn answer(
             session: id,
             state: p.estimate.state.to_vec(),
             goal: goal.to_vec(),
-            include_plan: setup.include_plan,
+            include_plan: setup.settings.include_plan,
             deadline_monotonic_ns,
         }))
         .await

@@ -40,10 +40,12 @@ fn parse_config(c: &Option<freepush_proto::v1::Config>) -> Result<Config, wire::
     let c = c
         .as_ref()
         .ok_or_else(|| failure(FailureKind::Internal, "request without a configuration"))?;
-    convert::config_from_proto(Some(c), &convert::Defaults::default()).map_err(|e| wire::Failure {
-        kind: FailureKind::InvalidArgument as i32,
-        message: e.to_string(),
-        field: e.field.clone(),
+    convert::config_from_proto(Some(c), &convert::ProtoDefaults::default()).map_err(|e| {
+        wire::Failure {
+            kind: FailureKind::InvalidArgument as i32,
+            message: e.to_string(),
+            field: e.field.clone(),
+        }
     })
 }
 

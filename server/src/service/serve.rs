@@ -1,0 +1,376 @@
+//! The `freepush-server serve` process around the service: its options,
+//! logging, the runtime, binding, the worker pool, health and reflection,
+//! the metrics endpoint, and on SIGINT/SIGTERM the drain and shutdown.
+//!
+//! Drain: new Control streams are refused and health turns NOT_SERVING; the
+//! open streams may go on for `--drain-timeout-s` (a second signal cuts that
+//! short), then they are ended with UNAVAILABLE. Then the gRPC and metrics
+//! servers stop and the workers are shut down.
+
+use std::io::Write;
+use std::net::SocketAddr;
+use std::sync::Arc;
+use std::time::Duration;
+
+use tokio::net::TcpListener;
+use tokio::sync::watch;
+use tokio::task::JoinHandle;
+
+use super::convert::ProtoDefaults;
+use super::pool::Pool;
+use super::stats::Stats;
+use super::{grpc_service, metrics, Shared, SERVICE_NAME};
+use crate::error::CliError;
+
+#[derive(clap::ValueEnum, Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum LogFormat {
+    #[default]
+    Text,
+    Json,
+}
+
+impl LogFormat {
+    fn name(self) -> &'static str {
+        match self {
+            LogFormat::Text => "text",
+            LogFormat::Json => "json",
+        }
+    }
+}
+
+/// Options of `freepush-server serve`; each has an environment variable.
+#[derive(clap::Parser, Debug, Clone)]
+#[command(name = "freepush-server serve")]
+pub struct ServeArgs {
+    /// Address of the gRPC endpoint (port 0 picks a free one; the bound
+    /// address is printed on stdout).
+    #[arg(long, env = "FREEPUSH_LISTEN", default_value = "127.0.0.1:50051")]
+    pub listen: String,
+    /// Address of the Prometheus endpoint (`GET /metrics`); off when unset.
+    #[arg(long, env = "FREEPUSH_METRICS_LISTEN")]
+    pub metrics_listen: Option<String>,
+    /// Solver worker processes [default: the number of available cores].
+    #[arg(long, env = "FREEPUSH_WORKERS", value_parser = clap::value_parser!(u16).range(1..=256))]
+    pub workers: Option<u16>,
+    /// Most Control streams open at once; more are refused with RESOURCE_EXHAUSTED.
+    #[arg(long, env = "FREEPUSH_MAX_SESSIONS", default_value_t = 64, value_parser = clap::value_parser!(u32).range(1..))]
+    pub max_sessions: u32,
+    /// Largest gRPC message accepted or sent, bytes.
+    #[arg(long, env = "FREEPUSH_MAX_MESSAGE_BYTES", default_value_t = 1 << 20, value_parser = clap::value_parser!(u32).range(1024..))]
+    pub max_message_bytes: u32,
+    /// Solve deadline when a client's config leaves mpc.deadline_ms unset, ms.
+    #[arg(long, env = "FREEPUSH_DEFAULT_DEADLINE_MS", default_value_t = 50.0)]
+    pub default_deadline_ms: f64,
+    /// On SIGINT/SIGTERM, how long open Control streams may go on, s.
+    #[arg(long, env = "FREEPUSH_DRAIN_TIMEOUT_S", default_value_t = 10.0)]
+    pub drain_timeout_s: f64,
+    /// Log filter (`info`, `debug`, `freepush_server=debug,warn`, …).
+    #[arg(long, env = "FREEPUSH_LOG", default_value = "info")]
+    pub log_level: String,
+    /// Log line format on stderr.
+    #[arg(long, env = "FREEPUSH_LOG_FORMAT", value_enum, default_value_t = LogFormat::Text)]
+    pub log_format: LogFormat,
+}
+
+impl ServeArgs {
+    /// The options from the environment alone (no subcommand given).
+    pub fn from_env() -> Self {
+        <Self as clap::Parser>::parse_from(["freepush-server serve"])
+    }
+
+    fn check(&self) -> Result<(), CliError> {
+        if !(self.default_deadline_ms.is_finite() && self.default_deadline_ms > 0.0) {
+            return Err(CliError::Input(format!(
+                "--default-deadline-ms: must be finite and > 0, got {}",
+                self.default_deadline_ms
+            )));
+        }
+        if !(self.drain_timeout_s.is_finite() && self.drain_timeout_s >= 0.0) {
+            return Err(CliError::Input(format!(
+                "--drain-timeout-s: must be finite and >= 0, got {}",
+                self.drain_timeout_s
+            )));
+        }
+        Ok(())
+    }
+
+    /// `--drain-timeout-s` (checked finite and >= 0); too long for a
+    /// `Duration` means forever.
+    fn drain_timeout(&self) -> Duration {
+        Duration::try_from_secs_f64(self.drain_timeout_s).unwrap_or(Duration::MAX)
+    }
+}
+
+fn env_filter(level: &str) -> Result<tracing_subscriber::EnvFilter, String> {
+    tracing_subscriber::EnvFilter::try_new(level).map_err(|e| format!("log level `{level}`: {e}"))
+}
+
+fn init_logging(level: &str, format: LogFormat) -> Result<(), CliError> {
+    let filter = env_filter(level).map_err(CliError::Input)?;
+    let builder = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()));
+    let result = match format {
+        LogFormat::Text => builder.try_init(),
+        LogFormat::Json => builder.json().try_init(),
+    };
+    // Already initialised (tests): keep the first.
+    let _ = result;
+    Ok(())
+}
+
+/// Logging of a worker process, as its front told it through the env
+/// (see [`worker_env`]).
+pub(super) fn init_logging_from_env() {
+    let level = std::env::var("FREEPUSH_LOG").unwrap_or_else(|_| "info".into());
+    let format = match std::env::var("FREEPUSH_LOG_FORMAT").as_deref() {
+        Ok("json") => LogFormat::Json,
+        _ => LogFormat::Text,
+    };
+    if env_filter(&level).is_err() {
+        let _ = init_logging("info", format);
+    } else {
+        let _ = init_logging(&level, format);
+    }
+}
+
+/// The environment that makes the workers log like the front.
+fn worker_env(args: &ServeArgs) -> Vec<(String, String)> {
+    vec![
+        ("FREEPUSH_LOG".to_string(), args.log_level.clone()),
+        (
+            "FREEPUSH_LOG_FORMAT".to_string(),
+            args.log_format.name().to_string(),
+        ),
+    ]
+}
+
+/// `freepush-server serve`.
+pub fn serve(args: ServeArgs) -> Result<(), CliError> {
+    args.check()?;
+    init_logging(&args.log_level, args.log_format)?;
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .thread_name("freepush-front")
+        .build()
+        .map_err(|e| CliError::Runtime(format!("starting the runtime: {e}")))?;
+    let result = runtime.block_on(run(args));
+    runtime.shutdown_timeout(Duration::from_secs(1));
+    result
+}
+
+fn runtime_error(what: &str, e: &dyn std::fmt::Display) -> CliError {
+    CliError::Runtime(format!("{what}: {e}"))
+}
+
+async fn wait_for_signal() -> &'static str {
+    #[cfg(unix)]
+    {
+        use tokio::signal::unix::{signal, SignalKind};
+        let mut term = match signal(SignalKind::terminate()) {
+            Ok(s) => s,
+            Err(_) => {
+                let _ = tokio::signal::ctrl_c().await;
+                return "SIGINT";
+            }
+        };
+        tokio::select! {
+            _ = term.recv() => "SIGTERM",
+            _ = tokio::signal::ctrl_c() => "SIGINT",
+        }
+    }
+    #[cfg(not(unix))]
+    {
+        let _ = tokio::signal::ctrl_c().await;
+        "SIGINT"
+    }
+}
+
+/// Resolves once `stop` is set: the servers' shutdown signal.
+async fn stopped(mut stop: watch::Receiver<bool>) {
+    let _ = stop.wait_for(|s| *s).await;
+}
+
+async fn run(args: ServeArgs) -> Result<(), CliError> {
+    let listener = TcpListener::bind(&args.listen)
+        .await
+        .map_err(|e| runtime_error(&format!("binding {}", args.listen), &e))?;
+    let addr = listener
+        .local_addr()
+        .map_err(|e| runtime_error("reading the bound address", &e))?;
+    let metrics_listener = match args.metrics_listen.as_deref().filter(|a| !a.is_empty()) {
+        None => None,
+        Some(a) => Some(
+            TcpListener::bind(a)
+                .await
+                .map_err(|e| runtime_error(&format!("binding the metrics address {a}"), &e))?,
+        ),
+    };
+
+    let workers = match args.workers {
+        Some(n) => usize::from(n),
+        None => std::thread::available_parallelism().map_or(1, |n| n.get()),
+    };
+    let stats = Arc::new(Stats::new());
+    let pool = Pool::start(workers, worker_env(&args), stats.clone())
+        .await
+        .map_err(CliError::Runtime)?;
+    let shared = Arc::new(Shared::new(
+        pool.clone(),
+        stats,
+        ProtoDefaults {
+            deadline_ms: args.default_deadline_ms,
+        },
+        args.max_sessions as usize,
+    ));
+
+    let (stop_tx, stop_rx) = watch::channel(false);
+    let (health, mut server) = start_grpc(
+        listener,
+        &shared,
+        args.max_message_bytes as usize,
+        stop_rx.clone(),
+    )
+    .await?;
+    let metrics = metrics_listener.map(|l| start_metrics(l, &shared, stop_rx));
+
+    tracing::info!(
+        address = %addr,
+        workers,
+        worker_pids = ?pool.pids(),
+        max_sessions = args.max_sessions,
+        default_deadline_ms = args.default_deadline_ms,
+        "freepush-server ready"
+    );
+    {
+        let mut out = std::io::stdout().lock();
+        let _ = writeln!(out, "freepush-server listening on {addr}");
+        let _ = out.flush();
+    }
+
+    let signal = tokio::select! {
+        s = wait_for_signal() => s,
+        r = &mut server => {
+            pool.shutdown(Duration::from_secs(2)).await;
+            return match r {
+                Ok(Ok(())) => Ok(()),
+                Ok(Err(e)) => Err(runtime_error("the gRPC server failed", &e)),
+                Err(e) => Err(runtime_error("the gRPC server failed", &e)),
+            };
+        }
+    };
+
+    drain(&shared, &health, signal, &args).await;
+
+    // Stop accepting and close the connections (GOAWAY); give in-flight
+    // unary calls, health watches and metrics scrapes a moment.
+    stop_tx.send_replace(true);
+    let grace = tokio::time::Instant::now() + Duration::from_secs(1);
+    if tokio::time::timeout_at(grace, &mut server).await.is_err() {
+        server.abort();
+    }
+    if let Some(mut m) = metrics {
+        match tokio::time::timeout_at(grace, &mut m).await {
+            Err(_) => m.abort(),
+            Ok(Ok(Err(e))) => tracing::warn!(error = %e, "the metrics endpoint failed"),
+            Ok(_) => {}
+        }
+    }
+    pool.shutdown(Duration::from_secs(2)).await;
+    let t = shared.stats.transport_summary();
+    tracing::info!(
+        worker_round_trips = t.count,
+        transport_p50_us = t.p50_ms * 1e3,
+        transport_p99_us = t.p99_ms * 1e3,
+        transport_max_us = t.max_ms * 1e3,
+        "freepush-server stopped"
+    );
+    Ok(())
+}
+
+type Health = tonic_health::server::HealthReporter;
+type ServerTask = JoinHandle<Result<(), tonic::transport::Error>>;
+
+/// Serves FreePush, health and reflection on `listener` until `stop`.
+async fn start_grpc(
+    listener: TcpListener,
+    shared: &Arc<Shared>,
+    max_message_bytes: usize,
+    stop: watch::Receiver<bool>,
+) -> Result<(Health, ServerTask), CliError> {
+    let (health, health_service) = tonic_health::server::health_reporter();
+    health
+        .set_service_status(SERVICE_NAME, tonic_health::ServingStatus::Serving)
+        .await;
+    let reflection = || {
+        tonic_reflection::server::Builder::configure()
+            .register_encoded_file_descriptor_set(freepush_proto::v1::FILE_DESCRIPTOR_SET)
+            .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+    };
+    let reflection_v1 = reflection()
+        .build_v1()
+        .map_err(|e| runtime_error("building reflection", &e))?;
+    let reflection_v1alpha = reflection()
+        .build_v1alpha()
+        .map_err(|e| runtime_error("building reflection", &e))?;
+
+    let incoming = tonic::transport::server::TcpIncoming::from(listener).with_nodelay(Some(true));
+    let server = tonic::transport::Server::builder()
+        .add_service(health_service)
+        .add_service(reflection_v1)
+        .add_service(reflection_v1alpha)
+        .add_service(grpc_service(shared.clone(), max_message_bytes))
+        .serve_with_incoming_shutdown(incoming, stopped(stop));
+    Ok((health, tokio::spawn(server)))
+}
+
+/// Serves `GET /metrics` on `listener` until `stop`.
+fn start_metrics(
+    listener: TcpListener,
+    shared: &Arc<Shared>,
+    stop: watch::Receiver<bool>,
+) -> JoinHandle<std::io::Result<()>> {
+    let addr: Option<SocketAddr> = listener.local_addr().ok();
+    tracing::info!(address = ?addr, "Prometheus metrics on /metrics");
+    let shared = shared.clone();
+    tokio::spawn(metrics::serve(
+        listener,
+        move || shared.prometheus(),
+        stopped(stop),
+    ))
+}
+
+/// Refuses new sessions, reports NOT_SERVING and lets the open streams end:
+/// by themselves within the drain timeout, else (or at a second signal)
+/// with UNAVAILABLE, waiting at most a second more for them.
+async fn drain(shared: &Shared, health: &Health, signal: &'static str, args: &ServeArgs) {
+    tracing::info!(
+        signal,
+        open_sessions = shared.open_streams(),
+        drain_timeout_s = args.drain_timeout_s,
+        "draining"
+    );
+    shared.start_draining();
+    health
+        .set_service_status(SERVICE_NAME, tonic_health::ServingStatus::NotServing)
+        .await;
+    health
+        .set_service_status("", tonic_health::ServingStatus::NotServing)
+        .await;
+    let drained = tokio::select! {
+        done = tokio::time::timeout(args.drain_timeout(), shared.streams_closed()) => done.is_ok(),
+        s = wait_for_signal() => {
+            tracing::warn!(signal = s, "second signal: not waiting for open sessions");
+            false
+        }
+    };
+    if !drained {
+        tracing::warn!(
+            open_sessions = shared.open_streams(),
+            "ending the open sessions"
+        );
+        shared.abort_sessions();
+        let _ = tokio::time::timeout(Duration::from_secs(1), shared.streams_closed()).await;
+    }
+}
