@@ -1,15 +1,23 @@
 //! Control streams end to end against the real server: a closed-loop push
-//! reaches its goal, concurrent sessions compute exactly what the same
-//! sessions compute one after the other, and a client that goes away in
-//! the middle of a solve frees its session.
+//! reaches its goal; a session's replies (the first one the in-process
+//! cold solve, timings, plan, goal changes, contact loss, goal reached)
+//! and its statistics; the newest of a burst of observations wins;
+//! concurrent sessions compute exactly what the same sessions compute one
+//! after the other; a client that goes away in the middle of a solve frees
+//! its session; a session reconnects when the server restarts.
 
 use std::time::{Duration, Instant};
 
 use freepush_client::closed_loop::LoopOptions;
-use freepush_client::config::{self, ConfigBuilder, Hessian};
-use freepush_client::plant::{relative_goal, Plant};
+use freepush_client::config::{ConfigBuilder, Hessian};
 use freepush_client::{pb, Client};
-use freepush_e2e::{eventually, push, session_config, Server};
+use freepush_e2e::{
+    effective_config, eventually, goal_ahead, goal_msg, goal_session, lock_step, model_plant,
+    observation, observe, pose, push, session_config, Server, Stream, START,
+};
+use freepush_plant::Plant;
+use freepush_proto::latency::brief;
+use pb::control_request::Msg;
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn closed_loop_push_through_grpc_reaches_its_goal() {
@@ -35,8 +43,8 @@ async fn closed_loop_push_through_grpc_reaches_its_goal() {
         out.final_error,
         out.sim_time,
         out.steps.len(),
-        out.round_trip().brief(),
-        out.server().brief(),
+        brief(&out.round_trip()),
+        brief(&out.server()),
         out.deadline_misses()
     );
     assert!(
@@ -74,9 +82,8 @@ async fn commands(
     steps: usize,
     name: &str,
 ) -> Vec<(f64, f64)> {
-    let model = config::model(config);
-    let mut plant = Plant::at_origin(model, config::dt(config));
-    let goal = relative_goal(&model, &plant.state, distance, bearing_deg);
+    let mut plant = model_plant(config);
+    let goal = goal_ahead(config, distance, bearing_deg);
     let mut session = client
         .session(session_config(config, goal, name))
         .await
@@ -85,7 +92,7 @@ async fn commands(
     let mut out = Vec::with_capacity(steps);
     for k in 0..steps {
         let reply = session
-            .step(plant.observation(k as u64))
+            .step(observe(&plant, k as u64))
             .await
             .expect("reply");
         assert!(
@@ -142,19 +149,18 @@ async fn a_client_that_disconnects_mid_solve_frees_its_session() {
         .mpc(|m| {
             m.horizon(200)
                 .hessian(Hessian::LimitedMemory)
-                .tol(1e-14)
-                .max_iter(100_000)
+                .tol(1e-12) // the least allowed
+                .max_iter(10_000) // the most allowed
                 .deadline_ms(deadline_ms)
         })
         .build();
-    let model = config::model(&config);
-    let plant = Plant::at_origin(model, config::dt(&config));
-    let goal = relative_goal(&model, &plant.state, 3.0, 0.0);
+    let plant = model_plant(&config);
+    let goal = goal_ahead(&config, 3.0, 0.0);
     let mut session = client
         .session(session_config(&config, goal, "goes away"))
         .await
         .unwrap();
-    session.send(plant.observation(0)).await.unwrap();
+    session.send(observe(&plant, 0)).await.unwrap();
     assert!(
         eventually(Duration::from_secs(5), || async {
             client.stats().await.unwrap().active_sessions == 1
@@ -196,28 +202,27 @@ async fn a_client_that_disconnects_mid_solve_frees_its_session() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_session_reconnects_and_resends_its_config_when_the_server_restarts() {
     let first = Server::start(&[]);
-    let port = first.inner.port();
+    let port = first.port();
     let client = first.client().await;
     let config = ConfigBuilder::new().mpc(|m| m.deadline_ms(5000.0)).build();
-    let model = config::model(&config);
-    let mut plant = Plant::at_origin(model, config::dt(&config));
-    let goal = relative_goal(&model, &plant.state, 1.0, 0.0);
+    let mut plant = model_plant(&config);
+    let goal = goal_ahead(&config, 1.0, 0.0);
     let mut session = client
         .session(session_config(&config, goal, "survivor"))
         .await
         .unwrap();
     for seq in 0..5 {
-        let r = session.step(plant.observation(seq)).await.unwrap();
+        let r = session.step(observe(&plant, seq)).await.unwrap();
         plant.step(r.v, r.omega);
     }
     // The server dies hard; another one comes up on the same port.
-    first.inner.signal(libc::SIGKILL).unwrap();
+    first.signal(libc::SIGKILL);
     drop(first);
     let second = Server::start_on(&format!("127.0.0.1:{port}"), &[]);
-    assert_eq!(second.inner.port(), port);
+    assert_eq!(second.port(), port);
     for seq in 5..10 {
         let r = session
-            .step(plant.observation(seq))
+            .step(observe(&plant, seq))
             .await
             .expect("the session carries on on the new server");
         assert_eq!(r.seq, seq);
@@ -230,4 +235,147 @@ async fn a_session_reconnects_and_resends_its_config_when_the_server_restarts() 
     assert_eq!(stats.active_sessions, 1, "{stats:?}");
     assert_eq!(stats.sessions[0].name, "survivor");
     session.finish().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_session_reports_its_solves_goal_changes_contact_loss_and_goal_reached() {
+    let server = Server::start(&["--workers", "2"]);
+    let client = server.client().await;
+    let mut grpc = server.grpc().await;
+
+    // A config, then a closed loop; the first reply is the in-process cold solve.
+    let mut stream = Stream::session(&mut grpc, goal_session(1000.0, "smoke"))
+        .await
+        .unwrap();
+    let replies = lock_step(&mut stream, 12, 1000.0).await;
+    assert_eq!(replies.len(), 12);
+    let first = &replies[0];
+    assert!(first.iterations > 0, "{first:?}");
+    assert!(first.solve_time_us > 0);
+    assert!(first.server_time_us >= first.solve_time_us, "{first:?}");
+    assert!(!first.contact_lost && !first.goal_reached);
+    assert!(first.contact_separation.abs() < 1e-9);
+    let plan = first.plan.as_ref().expect("include_plan");
+    let n = effective_config(1000.0).mpc.horizon;
+    assert_eq!(plan.states.len(), n + 1);
+    assert_eq!(plan.controls.len(), n);
+    assert_eq!(plan.push_force.len(), n);
+    assert_eq!(first.push_force, plan.push_force[0]);
+    let last = replies.last().unwrap();
+    assert!(
+        last.goal_distance < first.goal_distance,
+        "{first:?} {last:?}"
+    );
+    for r in &replies {
+        assert!(
+            r.status == pb::SolveStatus::Converged as i32
+                || r.status == pb::SolveStatus::Acceptable as i32,
+            "{r:?}"
+        );
+    }
+
+    // A new goal mid-session changes the distance reported.
+    stream.send(Msg::Goal(goal_msg([1.8, -0.3, 0.0]))).await;
+    let model = effective_config(1000.0).model();
+    stream
+        .send(Msg::Observation(observation(&model, &START, 5.0, 999)))
+        .await;
+    let r = stream.next().await.unwrap().unwrap();
+    let object = model.object_pose(&START);
+    let expected = (object[0] - 1.8).hypot(object[1] + 0.3);
+    assert!((r.goal_distance - expected).abs() < 1e-12, "{r:?}");
+
+    // Contact lost: the robot 30 cm behind the box.
+    let mut far = observation(&model, &START, 6.0, 1000);
+    far.robot = pose([-0.3, 0.0, 0.0]);
+    stream.send(Msg::Observation(far)).await;
+    let r = stream.next().await.unwrap().unwrap();
+    assert_eq!(r.status, pb::SolveStatus::ContactLost as i32, "{r:?}");
+    assert_eq!(r.source, pb::CommandSource::Stop as i32);
+    assert!(r.contact_lost);
+    assert_eq!((r.v, r.omega), (0.0, 0.0));
+    assert!((r.contact_separation - 0.3).abs() < 1e-9, "{r:?}");
+
+    // Goal reached: the goal where the object is.
+    stream
+        .send(Msg::Goal(goal_msg([object[0] + 0.01, object[1], 0.0])))
+        .await;
+    stream
+        .send(Msg::Observation(observation(&model, &START, 6.1, 1001)))
+        .await;
+    let r = stream.next().await.unwrap().unwrap();
+    assert!(r.goal_reached, "{r:?}");
+    assert_eq!(r.source, pb::CommandSource::Stop as i32);
+    assert_eq!((r.v, r.omega, r.iterations), (0.0, 0.0, 0));
+
+    // Stats while the session is live: 12 + 1 solves (no solve for the
+    // contact loss and the goal reached).
+    let stats = client.stats().await.unwrap();
+    assert_eq!(stats.active_sessions, 1);
+    assert_eq!(stats.sessions.len(), 1);
+    let s = &stats.sessions[0];
+    assert_eq!(s.name, "smoke");
+    assert_eq!(s.solves, 13, "{s:?}");
+    let solve = s.solve.unwrap();
+    let srv = s.server.unwrap();
+    assert_eq!(solve.count, 13);
+    assert!(solve.p50_ms > 0.0 && solve.max_ms >= solve.p99_ms && solve.p99_ms >= solve.p50_ms);
+    assert!(srv.p50_ms >= solve.p50_ms, "{srv:?} {solve:?}");
+    eprintln!("session stats: {s:?}");
+
+    // Closing the request stream ends the reply stream cleanly.
+    stream.close();
+    assert!(stream.next().await.unwrap().is_none());
+    assert!(
+        eventually(Duration::from_secs(5), || async {
+            client.stats().await.unwrap().active_sessions == 0
+        })
+        .await
+    );
+    let stats = client.stats().await.unwrap();
+    assert_eq!(stats.total_sessions, 1);
+    assert_eq!(stats.solves, 13, "{stats:?}");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_newest_observation_wins() {
+    let server = Server::start(&["--workers", "1"]);
+    let client = server.client().await;
+    let mut grpc = server.grpc().await;
+    let mut s = Stream::session(&mut grpc, goal_session(1000.0, "burst"))
+        .await
+        .unwrap();
+    let model = effective_config(1000.0).model();
+    // One observation, then (while it is being planned) 29 more at once:
+    // each newer one replaces the waiting one.
+    s.send(Msg::Observation(observation(&model, &START, 0.0, 0)))
+        .await;
+    let first = s.next().await.unwrap().unwrap();
+    assert_eq!((first.seq, first.dropped_observations), (0, 0));
+    s.send(Msg::Observation(observation(&model, &START, 0.1, 1)))
+        .await;
+    tokio::time::sleep(Duration::from_millis(1)).await;
+    for k in 2..30u64 {
+        s.send(Msg::Observation(observation(
+            &model,
+            &START,
+            k as f64 * 0.1,
+            k,
+        )))
+        .await;
+    }
+    s.close();
+    let mut replies = vec![first];
+    while let Some(r) = s.next().await.unwrap() {
+        replies.push(r);
+    }
+    let seqs: Vec<u64> = replies.iter().map(|r| r.seq).collect();
+    eprintln!("answered {seqs:?}");
+    assert!(replies.len() < 30, "{seqs:?}");
+    assert_eq!(*seqs.last().unwrap(), 29, "the newest is always answered");
+    assert!(seqs.windows(2).all(|w| w[0] < w[1]));
+    let last = replies.last().unwrap();
+    assert_eq!(last.dropped_observations, 30 - replies.len() as u64);
+    let stats = client.stats().await.unwrap();
+    assert_eq!(stats.dropped_observations, 30 - replies.len() as u64);
 }

@@ -1,14 +1,23 @@
-//! Bad input end to end: each refusal carries its documented gRPC code
-//! (INVALID_ARGUMENT naming the field, FAILED_PRECONDITION for an
-//! observation before the config, a refusal for an oversized message),
-//! and the server keeps serving afterwards.
+//! Bad input and limits end to end: each refusal carries its documented
+//! gRPC code (INVALID_ARGUMENT naming the field, with a `BadRequest`
+//! detail, FAILED_PRECONDITION for an observation before the config,
+//! RESOURCE_EXHAUSTED beyond `--max-sessions`, a refusal for a message
+//! over the 1 MiB default or `--max-message-bytes`), extreme but finite
+//! values are answered without a crash, the server keeps serving
+//! afterwards, and its Prometheus metrics count what happened.
+
+use std::time::Duration;
 
 use freepush_client::config::ConfigBuilder;
-use freepush_client::plant::Plant;
-use freepush_client::{config, pb, Error};
-use freepush_e2e::{session_config, Server};
+use freepush_client::{pb, Error};
+use freepush_e2e::{
+    effective_config, eventually, free_port, goal_msg, goal_session, lock_step, metrics,
+    model_plant, observation, observe, pose, session_config, Server, Stream, START,
+};
+use pb::control_request::Msg;
 use tokio_stream::StreamExt;
 use tonic::Code;
+use tonic_types::StatusExt;
 
 fn goal() -> pb::Goal {
     pb::Goal {
@@ -30,19 +39,36 @@ fn zeros() -> Vec<f64> {
     vec![0.0; 9]
 }
 
+/// `err` has `code` and a message `field: reason`.
 fn check(what: &str, err: Error, code: Code, field: &str) {
     assert_eq!(err.code(), Some(code), "{what}: {err}");
     let message = err.message().unwrap_or_default();
     assert!(
-        message.starts_with(field) && message.contains(field),
+        message.starts_with(&format!("{field}: ")),
         "{what}: the message should name `{field}`: {message}"
     );
 }
 
+/// `status` is INVALID_ARGUMENT, its message `field: reason`, and its
+/// `BadRequest` detail names `field`.
+fn check_status(what: &str, status: &tonic::Status, field: &str) {
+    assert_eq!(status.code(), Code::InvalidArgument, "{what}: {status:?}");
+    assert!(
+        status.message().starts_with(&format!("{field}: ")),
+        "{what}: the message should name `{field}`: {status:?}"
+    );
+    let details = status.get_error_details();
+    let bad = details
+        .bad_request()
+        .unwrap_or_else(|| panic!("{what}: no BadRequest detail: {status:?}"));
+    assert_eq!(bad.field_violations[0].field, field, "{what}: {status:?}");
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn bad_inputs_get_their_documented_status_and_the_server_keeps_serving() {
-    let server = Server::start(&[]);
+    let server = Server::start(&["--workers", "1"]);
     let client = server.client().await;
+    let mut grpc = server.grpc().await;
     let mpc =
         |f: fn(freepush_client::config::MpcBuilder) -> freepush_client::config::MpcBuilder| {
             ConfigBuilder::new().mpc(f).build()
@@ -88,7 +114,7 @@ async fn bad_inputs_get_their_documented_status_and_the_server_keeps_serving() {
         (
             "state with 8 values",
             plan(pb::Config::default(), vec![0.0; 8]),
-            "state",
+            "state.values",
         ),
     ];
     for (what, request, field) in cases {
@@ -97,7 +123,7 @@ async fn bad_inputs_get_their_documented_status_and_the_server_keeps_serving() {
         check(what, err, Code::InvalidArgument, field);
     }
 
-    // Simulate with dt 0.
+    // Simulate: the step and the configuration.
     let err = client
         .simulate(pb::SimulateRequest {
             config: None,
@@ -109,8 +135,25 @@ async fn bad_inputs_get_their_documented_status_and_the_server_keeps_serving() {
         .expect_err("simulate dt 0");
     eprintln!("Simulate dt 0: {err}");
     check("simulate dt 0", err, Code::InvalidArgument, "dt");
+    let err = client
+        .simulate(pb::SimulateRequest {
+            config: Some(ConfigBuilder::new().object(|o| o.mu(-1.0)).build()),
+            x0: Some(pb::State { values: zeros() }),
+            controls: vec![],
+            dt: 0.1,
+        })
+        .await
+        .expect_err("simulate mu -1");
+    eprintln!("Simulate mu -1: {err}");
+    check(
+        "simulate mu -1",
+        err,
+        Code::InvalidArgument,
+        "config.object.mu",
+    );
 
-    // Control: a bad session config is refused on the stream.
+    // Control: a bad session config is refused on the stream, with a
+    // BadRequest detail.
     for (what, cfg, field) in [
         (
             "session horizon 1",
@@ -119,26 +162,43 @@ async fn bad_inputs_get_their_documented_status_and_the_server_keeps_serving() {
         ),
         ("session q with 2 elements", q2.clone(), "config.mpc.q"),
     ] {
-        let model = config::model(&pb::Config::default());
-        let plant = Plant::at_origin(model, 0.1);
-        let result = match client.session(session_config(&cfg, goal(), what)).await {
-            Err(e) => Err(e),
-            Ok(mut s) => {
-                s.set_reconnect(false);
-                s.step(plant.observation(0)).await
-            }
-        };
-        let err = result.expect_err(what);
-        eprintln!("Control {what}: {err}");
-        check(what, err, Code::InvalidArgument, field);
+        let mut stream = Stream::session(&mut grpc, session_config(&cfg, goal(), what))
+            .await
+            .unwrap();
+        let model = effective_config(1000.0).model();
+        stream
+            .send(Msg::Observation(observation(&model, &START, 0.0, 0)))
+            .await;
+        let status = stream.next().await.expect_err(what);
+        eprintln!("Control {what}: {status:?}");
+        check_status(what, &status, field);
+        if field == "config.mpc.horizon" {
+            assert_eq!(
+                status.message(),
+                "config.mpc.horizon: must be in [2, 200], got 1"
+            );
+        }
+    }
+
+    // Control: a non-finite observation ends the session with INVALID_ARGUMENT.
+    {
+        let mut stream = Stream::session(&mut grpc, goal_session(50.0, "nan"))
+            .await
+            .unwrap();
+        let model = effective_config(50.0).model();
+        let mut o = observation(&model, &START, 0.0, 1);
+        o.object = pose([f64::NAN, 0.0, 0.0]);
+        stream.send(Msg::Observation(o)).await;
+        let status = stream.next().await.expect_err("a NaN observation");
+        eprintln!("Control NaN observation: {status:?}");
+        check_status("NaN observation", &status, "observation.object.x");
     }
 
     // Control: an observation before the config.
     {
-        let model = config::model(&pb::Config::default());
-        let plant = Plant::at_origin(model, 0.1);
+        let plant = model_plant(&pb::Config::default());
         let first = pb::ControlRequest {
-            msg: Some(pb::control_request::Msg::Observation(plant.observation(0))),
+            msg: Some(pb::control_request::Msg::Observation(observe(&plant, 0))),
         };
         let outcome: Result<(), tonic::Status> =
             match client.raw().control(tokio_stream::iter(vec![first])).await {
@@ -175,7 +235,34 @@ async fn bad_inputs_get_their_documented_status_and_the_server_keeps_serving() {
         );
     }
 
-    // Still serving: a plan succeeds, and so does a session.
+    // Extreme but finite values are answered (or refused), not crashed on.
+    let huge = 1e6;
+    let extreme = vec![huge, -huge, huge, huge, -huge, huge, huge, -huge, huge];
+    let reply = client
+        .plan(pb::PlanRequest {
+            config: None,
+            state: Some(pb::State {
+                values: extreme.clone(),
+            }),
+            goal: Some(goal_msg([-huge, huge, 0.0])),
+        })
+        .await;
+    eprintln!("extreme plan: {:?}", reply.as_ref().map(|r| r.status));
+    let reply = client
+        .simulate(pb::SimulateRequest {
+            config: None,
+            x0: Some(pb::State { values: extreme }),
+            controls: vec![pb::ControlInput { a: huge, xi: -huge }; 3],
+            dt: 1.0,
+        })
+        .await;
+    eprintln!(
+        "extreme simulate: {:?}",
+        reply.as_ref().map(|r| r.states.len())
+    );
+
+    // Still serving: a plan succeeds, and so does a session, on the same
+    // one worker process.
     let reply = client
         .plan(plan(pb::Config::default(), zeros()))
         .await
@@ -183,71 +270,118 @@ async fn bad_inputs_get_their_documented_status_and_the_server_keeps_serving() {
     assert!(reply.v.is_finite() && reply.omega.is_finite());
     let status = freepush_client::json::status_name(reply.status);
     assert!(
-        matches!(status, "converged" | "acceptable" | "deadline_reached"),
+        matches!(
+            status.as_str(),
+            "converged" | "acceptable" | "deadline_reached"
+        ),
         "{status}"
     );
-    let model = config::model(&pb::Config::default());
-    let plant = Plant::at_origin(model, 0.1);
-    let mut s = client
-        .session(session_config(
-            &pb::Config::default(),
-            goal(),
-            "after the errors",
-        ))
+    let mut s = Stream::session(&mut grpc, goal_session(1000.0, "after the errors"))
         .await
         .unwrap();
-    let reply = s
-        .step(plant.observation(0))
-        .await
-        .expect("a session still works");
-    assert_eq!(reply.seq, 0);
-    s.finish().await.unwrap();
+    lock_step(&mut s, 2, 1000.0).await;
+    assert_eq!(server.workers().len(), 1, "the worker was replaced");
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn sessions_beyond_the_limit_are_refused_with_resource_exhausted() {
-    let server = Server::start(&["--max-sessions", "1"]);
+async fn sessions_and_messages_beyond_the_limits_are_refused_and_counted_in_the_metrics() {
+    let metrics_address = format!("127.0.0.1:{}", free_port());
+    let server = Server::start(&[
+        "--workers",
+        "1",
+        "--max-sessions",
+        "1",
+        "--max-message-bytes",
+        "4096",
+        "--metrics-listen",
+        &metrics_address,
+    ]);
     let client = server.client().await;
-    let model = config::model(&pb::Config::default());
-    let plant = Plant::at_origin(model, 0.1);
-    let cfg = pb::Config::default();
-    let mut one = client
-        .session(session_config(&cfg, goal(), "one"))
-        .await
-        .unwrap();
-    one.step(plant.observation(0)).await.unwrap();
-    let err = match client.session(session_config(&cfg, goal(), "two")).await {
-        Err(e) => e,
-        Ok(mut s) => {
-            s.set_reconnect(false);
-            s.step(plant.observation(0))
-                .await
-                .expect_err("a second session")
-        }
+    let mut grpc = server.grpc().await;
+    let small = |name: &str| pb::SessionConfig {
+        include_plan: false, // a plan is larger than 4 KiB
+        ..goal_session(1000.0, name)
     };
-    assert_eq!(err.code(), Some(Code::ResourceExhausted), "{err}");
-    one.finish().await.unwrap();
-    // The place is free again.
-    let mut again = client
-        .session(session_config(&cfg, goal(), "three"))
-        .await
-        .unwrap();
-    let mut ok = false;
+
+    // One session; a second one is refused.
+    let mut one = Stream::session(&mut grpc, small("one")).await.unwrap();
+    lock_step(&mut one, 2, 1000.0).await;
+    let err = Stream::refusal(&mut grpc).await;
+    assert_eq!(err.code(), Code::ResourceExhausted, "{err:?}");
+    let mut rejected = 1u64;
+
+    // The client ends the first; its place is free again.
+    one.close();
+    assert!(one.next().await.unwrap().is_none());
+    let model = effective_config(1000.0).model();
+    let mut freed = false;
     for _ in 0..50 {
-        match again.step(plant.observation(0)).await {
-            Ok(_) => {
-                ok = true;
+        let mut again = Stream::session(&mut grpc, small("three")).await.unwrap();
+        again
+            .send(Msg::Observation(observation(&model, &START, 0.0, 0)))
+            .await;
+        match again.next().await {
+            Ok(Some(r)) => {
+                assert_eq!(r.seq, 0);
+                again.close();
+                assert!(again.next().await.unwrap().is_none());
+                freed = true;
                 break;
             }
-            Err(e) if e.code() == Some(Code::ResourceExhausted) => {
-                tokio::time::sleep(std::time::Duration::from_millis(20)).await;
-                again = client
-                    .session(session_config(&cfg, goal(), "three"))
-                    .await
-                    .unwrap();
+            Err(e) if e.code() == Code::ResourceExhausted => {
+                rejected += 1;
+                tokio::time::sleep(Duration::from_millis(20)).await;
             }
-            Err(e) => panic!("{e}"),
+            other => panic!("{other:?}"),
         }
     }
-    assert!(ok, "the session place was not freed");
+    assert!(freed, "the session place was not freed");
+    assert!(
+        eventually(Duration::from_secs(5), || async {
+            client.stats().await.unwrap().active_sessions == 0
+        })
+        .await
+    );
+
+    // A message over 4 KiB is refused.
+    let mut config = small("big");
+    config.session_name = "x".repeat(10_000);
+    let mut big = Stream::session(&mut grpc, config).await.unwrap();
+    let err = big.next().await.unwrap_err();
+    assert!(
+        matches!(
+            err.code(),
+            Code::ResourceExhausted | Code::OutOfRange | Code::Internal
+        ),
+        "{err:?}"
+    );
+
+    // Prometheus text: 2 + 1 solves, the refused sessions.
+    let text = metrics(&metrics_address).await;
+    assert!(text.starts_with("HTTP/1.1 200 OK"), "{text}");
+    assert!(text.contains("\nfreepush_solves_total 3\n"), "{text}");
+    assert!(
+        text.contains(&format!("\nfreepush_sessions_rejected_total {rejected}\n")),
+        "{text}"
+    );
+    assert!(
+        text.contains("freepush_solve_duration_seconds_count 3"),
+        "{text}"
+    );
+    assert!(text.contains("\nfreepush_active_sessions "), "{text}");
+    let transport = |what: &str| -> f64 {
+        let key = format!("\nfreepush_worker_transport_seconds_{what} ");
+        let i = text.find(&key).unwrap_or_else(|| panic!("no {key:?}")) + key.len();
+        text[i..]
+            .split_whitespace()
+            .next()
+            .unwrap()
+            .parse()
+            .unwrap()
+    };
+    eprintln!(
+        "worker transport overhead: mean {:.1} µs over {} round trips",
+        transport("sum") / transport("count") * 1e6,
+        transport("count")
+    );
 }

@@ -1,12 +1,17 @@
 //! The service around the MPC, end to end: gRPC health and reflection
-//! answer, statistics, and the `freepush` command line (`health`, `demo`,
-//! `plan`, `simulate`, `stats`, bad flags) against the real server.
+//! answer; Plan is the in-process cold solve and Simulate the model's
+//! accurate integrator; statistics; and the `freepush` command line
+//! (`health`, `demo`, `plan`, `simulate`, `stats`, bad flags) against the
+//! real server.
 
 use std::process::{Command, Output, Stdio};
 use std::time::Duration;
 
-use freepush_client::ServingStatus;
-use freepush_e2e::{cli_binary, Server};
+use freepush_client::{pb, ServingStatus};
+use freepush_e2e::{
+    cli_binary, deadline_config, effective_config, goal_msg, offline_plan, Server, GOAL,
+};
+use freepush_model::State;
 use tonic_reflection::pb::v1 as refl;
 
 async fn run_cli(args: Vec<String>, stdin: Option<&'static str>) -> Output {
@@ -114,6 +119,72 @@ async fn health_and_reflection_answer() {
         }
         other => panic!("unexpected reflection reply {other:?}"),
     }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn plan_is_the_in_process_cold_solve_and_simulate_the_model_integrator() {
+    let server = Server::start(&["--workers", "2"]);
+    let mut grpc = server.grpc().await;
+
+    // Plan: the same as `freepush-server plan`, the controller in process.
+    let state: State = [0.0, 0.0, 0.0, 0.1, 0.0, 0.0, 0.05, 0.0, 0.0];
+    let reply = grpc
+        .plan(pb::PlanRequest {
+            config: Some(deadline_config(1000.0)),
+            state: Some(pb::State {
+                values: state.to_vec(),
+            }),
+            goal: Some(goal_msg(GOAL)),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    let cold = offline_plan(&deadline_config(1000.0), &state, GOAL).await;
+    assert_eq!(
+        (reply.v, reply.omega),
+        (cold.v, cold.omega),
+        "{:?}",
+        cold.json
+    );
+    assert_eq!(reply.status, pb::SolveStatus::Converged as i32, "{reply:?}");
+    assert_eq!(cold.json["status"], "converged", "{:?}", cold.json);
+    let n = effective_config(1000.0).mpc.horizon;
+    assert_eq!(reply.plan.unwrap().states.len(), n + 1);
+    assert!(reply.cost.is_finite());
+
+    // Simulate: exactly the model's accurate integrator.
+    let controls = [[0.2, 0.0], [0.1, 0.3], [0.0, -0.2]];
+    let reply = grpc
+        .simulate(pb::SimulateRequest {
+            config: None,
+            x0: Some(pb::State {
+                values: state.to_vec(),
+            }),
+            controls: controls
+                .iter()
+                .map(|u| pb::ControlInput { a: u[0], xi: u[1] })
+                .collect(),
+            dt: 0.1,
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    let model = freepush_config::Config::default().model();
+    let expected = model.simulate(&state, &controls, 0.1);
+    assert_eq!(reply.states.len(), 3);
+    for (want, got) in expected.iter().zip(&reply.states) {
+        assert_eq!(got.values, want.to_vec());
+    }
+
+    // The plan counts as a solve, the simulation does not; no session.
+    let stats = grpc
+        .get_stats(pb::StatsRequest {})
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(stats.active_sessions, 0);
+    assert_eq!(stats.total_sessions, 0);
+    assert_eq!(stats.solves, 1, "{stats:?}");
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
