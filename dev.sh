@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # freepush developer entry point. Installs what it needs when missing.
 #   ./dev.sh demo    closed-loop push demo through the gRPC server
-#   ./dev.sh test    the whole test suite (format, lints, unit, end-to-end, container)
+#   ./dev.sh test    the whole test suite (format, lints, unit, end-to-end, Python client, container)
 #   ./dev.sh bench   closed-loop MPC benchmark (freepush-server bench)
 set -euo pipefail
 cd "$(dirname "$0")"
@@ -72,10 +72,16 @@ case "$cmd" in
     log "cargo test (release)"
     log_file=$(mktemp)
     trap 'rm -f "$log_file"' EXIT
-    cargo test --release --workspace 2>&1 | tee "$log_file"
-    # One closing line for the whole suite, summed over every test binary.
+    rc=0
+    cargo test --release --workspace 2>&1 | tee "$log_file" || rc=1
+    log "Python client: client/python/run_tests.sh (pytest against the release server)"
+    bash client/python/run_tests.sh 2>&1 | tee -a "$log_file" || rc=1
+    # One closing line for the whole suite, summed over every test binary
+    # and pytest's summary.
     awk '/^test result:/ { for (i = 1; i <= NF; i++) { if ($(i+1) ~ /^passed/) p += $i; if ($(i+1) ~ /^failed/) f += $i; if ($(i+1) ~ /^ignored/) s += $i } }
-         END { printf "suite: %d passed, %d failed, %d skipped\n", p, f, s; exit (p == 0 || f > 0) }' "$log_file"
+         /^=+ .*(passed|failed).* in [0-9.]+s/ { for (i = 1; i <= NF; i++) { if ($(i+1) ~ /^passed/) p += $i; if ($(i+1) ~ /^(failed|errors?)/) f += $i; if ($(i+1) ~ /^skipped/) s += $i } }
+         END { printf "suite: %d passed, %d failed, %d skipped\n", p, f, s; exit (p == 0 || f > 0) }' "$log_file" || rc=1
+    exit $rc
     ;;
   bench)
     ensure_apt; ensure_rust; build_release
