@@ -189,7 +189,9 @@ async fn plan_is_the_in_process_cold_solve_and_simulate_the_model_integrator() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn command_line_against_the_real_server() {
-    let server = Server::start(&[]);
+    // A budget that a loaded test machine cannot miss: the test is about
+    // the command line, not about timing (a cold `plan` once hit 50 ms).
+    let server = Server::start(&["--default-deadline-ms", "2000"]);
     let addr = server.address().to_string();
     // Without the scheme too.
     let bare = addr.trim_start_matches("http://").to_string();
