@@ -91,10 +91,8 @@ enum Command {
         #[arg(long)]
         realtime: bool,
         /// physics (rapier3d, Coulomb floor friction) or model (the
-        /// controller's own model). The default stays `model` until the
-        /// controller delivers on the physics plant (there it stops 5-10 cm
-        /// short today; BENCHMARKS.md).
-        #[arg(long, default_value = "model")]
+        /// controller's own model, the optimistic case).
+        #[arg(long, default_value = "physics")]
         plant: PlantKind,
         /// Pose noise, no twist, one period of delay and a box ±20 % off
         /// in mass and friction (the bench's realistic rows).

@@ -216,6 +216,9 @@ pub struct ScenarioReport {
     pub ipopt_solves: u64,
     pub deadline_misses: usize,
     pub fallbacks: usize,
+    /// Steps at which the observed box had come no closer to the goal for
+    /// a second although short of it.
+    pub stalled_steps: usize,
     /// Solver wall time of the warm-started steps (all but the first), ms.
     pub solve_ms: Latency,
     pub iterations: Iterations,
@@ -267,6 +270,7 @@ pub fn report_of(out: &RunOutcome, row: &Row, distance: f64, v_max: f64) -> Scen
             .iter()
             .filter(|s| s.output.source != crate::CommandSource::Plan)
             .count(),
+        stalled_steps: out.steps.iter().filter(|s| s.output.stalled).count(),
         solve_ms: Latency {
             p50: warm.quantile_ms(0.50),
             p90: warm.quantile_ms(0.90),
@@ -495,7 +499,7 @@ pub fn demo(config: Config, row: &Row, scenario: &str) -> Result<bool, CliError>
         let k = (r.time / config.mpc.dt).round() as usize;
         if k.is_multiple_of(steps_per_report) {
             println!(
-                "t = {:5.1} s  object ({:6.3}, {:6.3})  to goal {:.3} m  v {:.3} m/s  ω {:+.3} rad/s  f_n {:5.2} N  {} in {:.1} ms",
+                "t = {:5.1} s  object ({:6.3}, {:6.3})  to goal {:.3} m  v {:.3} m/s  ω {:+.3} rad/s  f_n {:5.2} N  {} in {:.1} ms{}",
                 r.time,
                 r.object[0],
                 r.object[1],
@@ -504,7 +508,8 @@ pub fn demo(config: Config, row: &Row, scenario: &str) -> Result<bool, CliError>
                 r.output.command.omega,
                 r.push_force(),
                 r.output.status,
-                ms(r.output.solve_time)
+                ms(r.output.solve_time),
+                if r.output.stalled { "  stalled" } else { "" }
             );
         }
     })

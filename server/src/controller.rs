@@ -33,6 +33,57 @@ const RESTART_COOLDOWN: usize = 10;
 /// iterations from a fresh guess (BENCHMARKS.md).
 const GOAL_CHANGE: f64 = 0.05;
 
+/// Part of a step's budget kept back from the solver, ms (at most 10 % of
+/// it): Ipopt notices the deadline only after an iteration, and the plan is
+/// built after the solve.
+const STEP_MARGIN_MS: f64 = 3.0;
+/// A restart solve starts only with this much of the budget left: its
+/// set-up and first iteration alone take about that (cold, N = 50).
+const MIN_RESTART_SOLVE: Duration = Duration::from_millis(4);
+
+/// Observed progress (issue 8): a step is *stalled* when the observed box
+/// has come less than [`STALL_MOTION`] closer to the goal over the last
+/// [`STALL_STEPS`] control steps while it is farther than
+/// [`STALL_DISTANCE`] from it. This is judged on what is observed, not on
+/// the plan: the model's soft friction lets a plan expect the box to coast
+/// on when a real floor has stopped it. Reported, not acted on: the two
+/// recoveries measured on the physics plant (a restart round from fresh
+/// guesses, and moving the target beyond the goal by the observed offset)
+/// did not reach more goals (BENCHMARKS.md section 4).
+const STALL_STEPS: usize = 10;
+const STALL_MOTION: f64 = 0.005;
+const STALL_DISTANCE: f64 = 0.02;
+
+/// The observed distances to the goal over the last steps.
+#[derive(Debug, Default)]
+struct Progress {
+    history: std::collections::VecDeque<f64>,
+}
+
+impl Progress {
+    fn reset(&mut self) {
+        self.history.clear();
+    }
+
+    /// Records the observed distance to the goal; returns whether the box
+    /// is stalled short of it.
+    fn observe(&mut self, distance: f64) -> bool {
+        if distance <= STALL_DISTANCE {
+            self.reset();
+            return false;
+        }
+        self.history.push_back(distance);
+        if self.history.len() <= STALL_STEPS {
+            return false;
+        }
+        let before = self
+            .history
+            .pop_front()
+            .expect("more than STALL_STEPS entries");
+        before - distance < STALL_MOTION
+    }
+}
+
 /// A velocity command for the robot.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct Command {
@@ -88,6 +139,9 @@ pub struct StepOutput {
     /// Whether this step solved from rolled-out guesses instead of (only)
     /// the warm start: the first step, a moved goal, or a parked plan.
     pub restarted: bool,
+    /// Whether the observed box came no closer to the goal over the last
+    /// second although it is short of it.
+    pub stalled: bool,
     /// Wall-clock time spent in the solver.
     pub solve_time: Duration,
     /// Whether the deadline cut this step's solves before any produced a
@@ -124,6 +178,7 @@ pub struct Controller {
     skipped: usize,
     /// The goal of the last step.
     goal: Option<[f64; 3]>,
+    progress: Progress,
 }
 
 /// Errors that make a controller unusable (not solver outcomes, which are
@@ -175,6 +230,7 @@ impl Controller {
             restart_cooldown: 0,
             skipped: 0,
             goal: None,
+            progress: Progress::default(),
         })
     }
 
@@ -196,6 +252,7 @@ impl Controller {
         self.restart_cooldown = 0;
         self.skipped = 0;
         self.goal = None;
+        self.progress.reset();
     }
 
     /// Clamps the measured state into the OCP's bounds.
@@ -222,20 +279,30 @@ impl Controller {
     /// `[x, y, θ]` and return the command to send now.
     pub fn step(&mut self, state: &State, goal: [f64; 3]) -> Result<StepOutput, ControllerError> {
         let started = Instant::now();
-        let deadline = started + Duration::from_secs_f64(self.config.mpc.deadline_ms / 1e3);
+        // The solver stops at the deadline only at its next iteration, and
+        // the plan and the reply come after it: keep a margin of the budget
+        // for them, so that the step as a whole stays inside it.
+        let budget_ms = self.config.mpc.deadline_ms;
+        let margin_ms = STEP_MARGIN_MS.min(0.1 * budget_ms);
+        let deadline = started + Duration::from_secs_f64((budget_ms - margin_ms) / 1e3);
         let (x0, adjustments) = self.adjust(state);
+        if let Some(g) = self.goal.replace(goal) {
+            if (g[0] - goal[0]).hypot(g[1] - goal[1]) > GOAL_CHANGE {
+                self.warm_source = None;
+                self.skipped = 0;
+                self.progress.reset();
+            }
+        }
+        let object = self.solver.problem().model().object_pose(state);
+        let stalled = self
+            .progress
+            .observe((goal[0] - object[0]).hypot(goal[1] - object[1]));
         {
             let p = self.solver.problem_mut();
             p.set_initial_state(x0);
             p.set_goal(goal);
         }
         let mut attempts = Attempts::default();
-        if let Some(g) = self.goal.replace(goal) {
-            if (g[0] - goal[0]).hypot(g[1] - goal[1]) > GOAL_CHANGE {
-                self.warm_source = None;
-                self.skipped = 0;
-            }
-        }
 
         if let Some(source) = &self.warm_source {
             let steps = 1 + std::mem::take(&mut self.skipped);
@@ -266,7 +333,7 @@ impl Controller {
                         break;
                     }
                 }
-                if left.is_zero() {
+                if left < MIN_RESTART_SOLVE {
                     break;
                 }
                 self.set_guess(turn);
@@ -291,6 +358,7 @@ impl Controller {
             iterations: attempts.iterations,
             solves: attempts.solves,
             restarted: restart,
+            stalled,
             solve_time,
             // A miss is a step whose command could not come from a fresh plan
             // because the deadline cut its solves.
@@ -333,6 +401,7 @@ impl Controller {
             iterations: 0,
             solves: 0,
             restarted: false,
+            stalled: false,
             solve_time: Duration::ZERO,
             deadline_missed: true,
             cost: f64::NAN,
@@ -516,4 +585,25 @@ fn shift_solution(problem: &PushProblem, prev: &Solution, out: &mut Solution, st
         }
     }
     debug_assert_eq!(u_index(n - 1) + NU + NX, out.x.len());
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_box_that_comes_no_closer_for_a_second_is_stalled() {
+        let mut p = Progress::default();
+        // Closing in at 2 cm per step: never stalled.
+        assert!((0..30).all(|k| !p.observe(1.0 - 0.02 * k as f64)));
+        // Standing 5 cm short: stalled once a full window has passed.
+        let stalled: Vec<bool> = (0..12).map(|_| p.observe(0.05)).collect();
+        assert!(
+            !stalled[..STALL_STEPS - 5].iter().any(|s| *s),
+            "{stalled:?}"
+        );
+        assert!(stalled[STALL_STEPS..].iter().all(|s| *s), "{stalled:?}");
+        // Within STALL_DISTANCE of the goal it is arrival, not a stall.
+        assert!((0..20).all(|_| !p.observe(0.01)));
+    }
 }

@@ -55,10 +55,9 @@ enum Command {
         /// Scenario name (see `bench`).
         #[arg(long, default_value = "left30_1.5m")]
         scenario: String,
-        /// physics (rapier3d, Coulomb floor) or model. The default stays
-        /// `model` until the controller delivers on the physics plant
-        /// (there it stops 5-10 cm short today; BENCHMARKS.md).
-        #[arg(long, default_value = "model")]
+        /// physics (rapier3d, Coulomb floor) or model (the controller's own
+        /// model, the optimistic case).
+        #[arg(long, default_value = "physics")]
         plant: PlantKind,
         /// Realistic sensing and a mismatched box (as the bench's realistic rows).
         #[arg(long)]

@@ -71,6 +71,49 @@ fn reference_scenarios_reach_their_goals_with_the_other_hessian() {
     run_all(config.clone(), config.object, 5);
 }
 
+/// The default configuration delivers on the independent physics plant
+/// (rapier3d, Coulomb floor friction), where the controller's model is
+/// wrong in kind, not only in its parameters.
+#[test]
+fn pushes_reach_their_goals_on_the_physics_plant() {
+    let config = config();
+    let model = config.model();
+    let mut controller = Controller::new(config.clone()).expect("controller");
+    let mut failures = Vec::new();
+    for scenario in Scenario::reference(&model)
+        .into_iter()
+        .filter(|s| ["straight_1.5m", "left30_1.5m", "right60_1.5m"].contains(&s.name.as_str()))
+    {
+        let mut plant = freepush_plant::PlantSettings::nominal(freepush_plant::PlantKind::Physics)
+            .build(
+                &config.robot,
+                &config.object,
+                &scenario.start,
+                config.mpc.dt,
+            )
+            .expect("physics plant");
+        let out = run(
+            &mut controller,
+            plant.as_mut(),
+            &scenario,
+            RunLimits::default(),
+            |_, _| {},
+        )
+        .unwrap();
+        eprintln!(
+            "{:28} physics reached={} error={:.3} m t={:.1} s",
+            out.name, out.reached, out.final_error, out.sim_time
+        );
+        if !out.reached {
+            failures.push(format!("{} (error {:.3} m)", out.name, out.final_error));
+        }
+    }
+    assert!(
+        failures.is_empty(),
+        "not reached on the physics plant: {failures:?}"
+    );
+}
+
 #[test]
 fn pushes_reach_their_goals_when_the_plant_differs_from_the_model() {
     // The controller believes the paper's box; the real one has its mass

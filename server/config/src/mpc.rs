@@ -40,10 +40,13 @@ pub struct MpcSettings {
     /// [0, 10⁶].
     pub r: [f64; 2],
     /// Weight of the object's squared distance to the goal at every
-    /// interval (a stage cost). Default 0.001: with the terminal cost alone
-    /// the plan only has to arrive by the horizon's end and the robot
-    /// creeps in; this small pull halves the time to the goal, while 0.005
-    /// and more make greedy plans that stall (BENCHMARKS.md). Range [0, 10⁶].
+    /// interval (a stage cost). Default 0, the paper's terminal cost alone,
+    /// chosen on the physics plant (BENCHMARKS.md section 4): there any
+    /// stage weight (1e-4 to 1e-3 measured) makes plans that rush the box at
+    /// the goal, let it drift sideways and stall a few centimetres short
+    /// (0.001 reached 4 of 13 nominal goals, 0 reached 13 of 13). On the
+    /// model plant 0.001 arrives faster (median time ratio 1.7 against
+    /// 2.5). Range [0, 10⁶].
     pub stage_position_weight: f64,
     /// Bound on |φ|, the object's yaw relative to the robot, degrees.
     /// Default 60. Range [1, 89].
@@ -78,7 +81,7 @@ impl Default for MpcSettings {
             substeps: 1,
             q: [1.0, 1.0, 0.0],
             r: [1e-3, 1e-3],
-            stage_position_weight: 1e-3,
+            stage_position_weight: 0.0,
             phi_max_deg: 60.0,
             d_margin: 0.02,
             min_push_force: None,

@@ -41,6 +41,13 @@ pub enum RateSource {
     Zero,
 }
 
+/// Gain of the first-order filter on rates derived from consecutive poses
+/// (1 would be the raw difference). 0.5 halves the noise a pose's jitter
+/// puts into `φ̇, ḋ` at one period of lag; on the physics plant with 2 mm /
+/// 0.5° pose noise it took the solver from 5-7 to 3-5 iterations a step and
+/// reached 9 of 13 goals against 8 (BENCHMARKS.md section 4).
+pub const RATE_FILTER_GAIN: f64 = 0.5;
+
 /// Wraps an angle to `(-π, π]`.
 pub fn wrap_angle(a: f64) -> f64 {
     let w = a.rem_euclid(std::f64::consts::TAU);
@@ -100,11 +107,18 @@ impl Model {
             )
         } else if let Some((prev, est)) = previous.filter(|(p, _)| obs.time > p.time) {
             let dt = obs.time - prev.time;
-            (
-                wrap_angle(phi - est.state[5]) / dt,
-                (d - est.state[6]) / dt,
-                RateSource::FiniteDifference,
-            )
+            let fd = [wrap_angle(phi - est.state[5]) / dt, (d - est.state[6]) / dt];
+            // A difference of two noisy poses is a noisy rate (2 mm of pose
+            // noise is ~3 cm/s at 10 Hz); after the first one, smooth it.
+            let [phi_dot, d_dot] = if est.rates == RateSource::FiniteDifference {
+                [
+                    est.state[7] + RATE_FILTER_GAIN * (fd[0] - est.state[7]),
+                    est.state[8] + RATE_FILTER_GAIN * (fd[1] - est.state[8]),
+                ]
+            } else {
+                fd
+            };
+            (phi_dot, d_dot, RateSource::FiniteDifference)
         } else {
             (0.0, 0.0, RateSource::Zero)
         };
@@ -128,7 +142,41 @@ impl Model {
 
 #[cfg(test)]
 mod tests {
+    use super::RATE_FILTER_GAIN;
     use crate::{Model, ObjectParams, Observation, RobotParams};
+
+    #[test]
+    fn rates_from_poses_follow_a_steady_slide_and_smooth_jitter() {
+        let m = Model::new(RobotParams::default(), ObjectParams::default());
+        let s = m.object.depth / 2.0 + m.robot.radius;
+        // The robot slides along the face at 0.1 m/s (d grows), box still.
+        let obs = |t: f64, jitter: f64| Observation {
+            time: t,
+            robot: [-s, 0.1 * t + jitter, 0.0],
+            v: 0.0,
+            omega: 0.0,
+            object: [0.0, 0.0, 0.0],
+            object_twist: None,
+        };
+        let mut prev: Option<(Observation, crate::ContactEstimate)> = None;
+        for k in 0..10 {
+            let o = obs(0.1 * k as f64, 0.0);
+            let e = m.estimate(&o, prev.as_ref().map(|(o, e)| (o, e)));
+            if k > 0 {
+                assert!((e.state[8] - 0.1).abs() < 1e-9, "ḋ = {}", e.state[8]);
+            }
+            prev = Some((o, e));
+        }
+        // One 2 mm jump moves the rate by half of what the raw difference
+        // would (0.02 m/s instead of 0.04).
+        let o = obs(1.0, 0.002);
+        let e = m.estimate(&o, prev.as_ref().map(|(o, e)| (o, e)));
+        assert!(
+            (e.state[8] - (0.1 + RATE_FILTER_GAIN * 0.02)).abs() < 1e-9,
+            "{}",
+            e.state[8]
+        );
+    }
 
     #[test]
     fn contact_needs_the_face_under_the_robot() {
