@@ -60,6 +60,24 @@ pub struct LoadReport {
     pub error_messages: Vec<String>,
     /// Goals reached (each robot gets a new goal after reaching one).
     pub goals_reached: u64,
+    /// Share of the replies whose command came from a plan made in time
+    /// (not a fallback, not a deadline miss), in [0, 1].
+    pub on_time_share: f64,
+    /// From a goal change to the first on-time plan for it.
+    pub goal_change_to_plan_ms: pb::LatencySummary,
+    /// Per robot: its replies and its deadline misses, in session order.
+    pub robots: Vec<RobotLine>,
+}
+
+/// One robot's line of the report.
+#[derive(Debug, Clone, Serialize)]
+pub struct RobotLine {
+    pub robot: usize,
+    pub replies: u64,
+    pub deadline_misses: u64,
+    pub on_time_share: f64,
+    pub goals_reached: u64,
+    pub error: Option<String>,
 }
 
 #[derive(Default)]
@@ -73,6 +91,36 @@ struct RobotResult {
     dropped: u64,
     error: Option<String>,
     goals_reached: u64,
+    /// Replies with a fresh plan made in time.
+    on_time: u64,
+    goal_change_to_plan: Latencies,
+}
+
+impl RobotResult {
+    /// Books one reply; `goal_changed` is when the goal last moved with no
+    /// on-time plan since.
+    fn reply(&mut self, r: &pb::ControlReply, goal_changed: &mut Option<Instant>) {
+        self.replies += 1;
+        self.server.record(Duration::from_micros(r.server_time_us));
+        self.solve.record(Duration::from_micros(r.solve_time_us));
+        self.deadline_misses += u64::from(r.deadline_missed);
+        self.dropped = self.dropped.max(r.dropped_observations);
+        let on_time = !r.deadline_missed && r.source == pb::CommandSource::Plan as i32;
+        if on_time {
+            self.on_time += 1;
+            if let Some(t) = goal_changed.take() {
+                self.goal_change_to_plan.record(t.elapsed());
+            }
+        }
+    }
+}
+
+fn share(part: u64, whole: u64) -> f64 {
+    if whole == 0 {
+        0.0
+    } else {
+        part as f64 / whole as f64
+    }
 }
 
 /// Bearing of robot `i`'s `k`-th goal, degrees: spread over ±40°.
@@ -137,6 +185,7 @@ async fn robot(client: Client, i: usize, options: LoadOptions, end: Instant) -> 
     let mut sent_at: BTreeMap<u64, Instant> = BTreeMap::new();
     let mut command = (0.0, 0.0);
     let mut seq = 0u64;
+    let mut goal_changed: Option<Instant> = None;
     let end = tokio::time::Instant::from_std(end);
     loop {
         tokio::select! {
@@ -153,6 +202,7 @@ async fn robot(client: Client, i: usize, options: LoadOptions, end: Instant) -> 
                         out.error = Some(e.to_string());
                         break;
                     }
+                    goal_changed = Some(Instant::now());
                 }
                 sent_at.insert(seq, Instant::now());
                 if let Err(e) = tx.send(observation_msg(seq, &plant.observe())).await {
@@ -170,11 +220,7 @@ async fn robot(client: Client, i: usize, options: LoadOptions, end: Instant) -> 
                     }
                     // Older observations were skipped by the server.
                     sent_at = sent_at.split_off(&r.seq);
-                    out.replies += 1;
-                    out.server.record(Duration::from_micros(r.server_time_us));
-                    out.solve.record(Duration::from_micros(r.solve_time_us));
-                    out.deadline_misses += u64::from(r.deadline_missed);
-                    out.dropped = out.dropped.max(r.dropped_observations);
+                    out.reply(&r, &mut goal_changed);
                     command = (r.v, r.omega);
                 }
                 Ok(None) => {
@@ -196,11 +242,7 @@ async fn robot(client: Client, i: usize, options: LoadOptions, end: Instant) -> 
                 if let Some(t) = sent_at.remove(&r.seq) {
                     out.round_trip.record(t.elapsed());
                 }
-                out.replies += 1;
-                out.server.record(Duration::from_micros(r.server_time_us));
-                out.solve.record(Duration::from_micros(r.solve_time_us));
-                out.deadline_misses += u64::from(r.deadline_missed);
-                out.dropped = out.dropped.max(r.dropped_observations);
+                out.reply(&r, &mut goal_changed);
             }
         };
         let _ = tokio::time::timeout(Duration::from_secs(2), drain).await;
@@ -249,6 +291,20 @@ pub async fn run(client: &Client, options: LoadOptions) -> LoadReport {
         errors: results.iter().filter(|r| r.error.is_some()).count() as u64,
         error_messages,
         goals_reached: results.iter().map(|r| r.goals_reached).sum(),
+        on_time_share: share(results.iter().map(|r| r.on_time).sum(), replies),
+        goal_change_to_plan_ms: all(|r| &r.goal_change_to_plan),
+        robots: results
+            .iter()
+            .enumerate()
+            .map(|(i, r)| RobotLine {
+                robot: i,
+                replies: r.replies,
+                deadline_misses: r.deadline_misses,
+                on_time_share: share(r.on_time, r.replies),
+                goals_reached: r.goals_reached,
+                error: r.error.clone(),
+            })
+            .collect(),
     }
 }
 
@@ -271,6 +327,28 @@ pub fn is_loopback(address: &str) -> bool {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn replies_are_booked_with_their_goal_change_latency() {
+        let mut r = RobotResult::default();
+        let mut changed = Some(Instant::now());
+        let late = pb::ControlReply {
+            deadline_missed: true,
+            source: pb::CommandSource::PreviousPlan as i32,
+            ..Default::default()
+        };
+        r.reply(&late, &mut changed);
+        assert!(changed.is_some(), "a miss is no plan for the new goal");
+        let fresh = pb::ControlReply {
+            source: pb::CommandSource::Plan as i32,
+            ..Default::default()
+        };
+        r.reply(&fresh, &mut changed);
+        assert!(changed.is_none());
+        assert_eq!((r.replies, r.deadline_misses, r.on_time), (2, 1, 1));
+        assert_eq!(r.goal_change_to_plan.count(), 1);
+        assert_eq!(share(r.on_time, r.replies), 0.5);
+    }
 
     #[test]
     fn loopback_only() {

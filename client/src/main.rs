@@ -601,9 +601,23 @@ async fn run(command: Command, local: Option<String>) -> Result<bool, Failure> {
                 println!("server:     {}", brief(&report.server_ms));
                 println!("solve:      {}", brief(&report.solve_ms));
                 println!(
-                    "deadline misses {}, dropped observations {}, errors {}",
-                    report.deadline_misses, report.dropped_observations, report.errors
+                    "deadline misses {}, on time {:.2} %, dropped observations {}, errors {}",
+                    report.deadline_misses,
+                    100.0 * report.on_time_share,
+                    report.dropped_observations,
+                    report.errors
                 );
+                println!(
+                    "goal change to first on-time plan: {}",
+                    brief(&report.goal_change_to_plan_ms)
+                );
+                let worst = report.robots.iter().max_by_key(|r| r.deadline_misses);
+                if let Some(w) = worst.filter(|w| w.deadline_misses > 0) {
+                    println!(
+                        "most misses: robot {} with {} of {} replies",
+                        w.robot, w.deadline_misses, w.replies
+                    );
+                }
                 for m in &report.error_messages {
                     println!("error: {m}");
                 }
