@@ -9,6 +9,7 @@ use freepush_config::ProtoDefaults;
 use freepush_model::{Control, State};
 use freepush_plant::{Plant, PlantKind, PlantSettings};
 use freepush_proto::latency::{Counts, Latencies};
+use freepush_proto::names::ShortName;
 use freepush_proto::v1 as pb;
 use serde::{Deserialize, Serialize};
 
@@ -143,14 +144,6 @@ struct PlanOutput {
     plan: PlanJson,
 }
 
-fn source_name(source: crate::CommandSource) -> &'static str {
-    match source {
-        crate::CommandSource::Plan => "plan",
-        crate::CommandSource::PreviousPlan => "previous_plan",
-        crate::CommandSource::Stop => "stop",
-    }
-}
-
 /// `plan`: one cold-started solve.
 pub fn plan() -> Result<(), CliError> {
     let input: PlanInput = read_stdin_json()?;
@@ -165,7 +158,7 @@ pub fn plan() -> Result<(), CliError> {
         v: out.command.v,
         omega: out.command.omega,
         status: out.status.as_str().into(),
-        source: source_name(out.source).into(),
+        source: crate::service::convert::command_source(out.source).short_name(),
         iterations: out.iterations,
         solves: out.solves,
         solve_ms: out.solve_time.as_secs_f64() * 1e3,
