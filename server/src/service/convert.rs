@@ -73,31 +73,19 @@ pub fn trajectory(plan: &Plan) -> pb::Trajectory {
 mod tests {
     use super::*;
 
-    fn session(config: pb::Config) -> pb::SessionConfig {
-        pb::SessionConfig {
-            config: Some(config),
-            goal: Some(pb::Goal {
-                x: 1.0,
-                y: 0.0,
-                theta: 0.0,
-            }),
-            ..Default::default()
-        }
-    }
-
-    fn mpc(m: pb::MpcSettings) -> pb::Config {
-        pb::Config {
-            mpc: Some(m),
-            ..Default::default()
-        }
-    }
-
     #[test]
     fn status_names_the_field_and_carries_a_bad_request() {
-        let s = session(mpc(pb::MpcSettings {
-            horizon: Some(1),
+        let s = pb::SessionConfig {
+            config: Some(pb::Config {
+                mpc: Some(pb::MpcSettings {
+                    horizon: Some(1),
+                    ..Default::default()
+                }),
+                ..Default::default()
+            }),
+            goal: Some(pb::Goal::default()),
             ..Default::default()
-        }));
+        };
         let status =
             invalid_argument(SessionSetup::from_proto(&s, &ProtoDefaults::default()).unwrap_err());
         assert_eq!(status.code(), Code::InvalidArgument);
