@@ -178,6 +178,9 @@ pub struct StepResult {
     /// the answer, ns (what the transport adds is the rest).
     #[prost(uint64, tag = "13")]
     pub handle_time_ns: u64,
+    /// The observed box came no closer to the goal over the last second.
+    #[prost(bool, tag = "14")]
+    pub stalled: bool,
 }
 
 #[derive(Clone, Copy, PartialEq, Eq, Debug, prost::Enumeration)]

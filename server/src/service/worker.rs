@@ -81,6 +81,7 @@ fn step_result(out: &StepOutput, include_plan: bool) -> wire::StepResult {
             .collect(),
         plan: include_plan.then(|| convert::trajectory(&out.plan)),
         handle_time_ns: 0,
+        stalled: out.stalled,
     }
 }
 
