@@ -418,6 +418,7 @@ async fn answer(
     reply.solve_time_us = r.solve_time_ns / 1000;
     reply.deadline_missed = r.deadline_missed;
     reply.push_force = r.push_force;
+    reply.stalled = r.stalled;
     reply.adjusted_fields = r.adjustments.into_iter().map(|a| a.field).collect();
     reply.plan = r.plan;
     Ok(reply)
