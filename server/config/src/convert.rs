@@ -28,6 +28,21 @@ pub const MAX_SIMULATE_SPEED: f64 = 100.0;
 /// Longest simulated time of one Simulate call (controls × dt), s.
 pub const MAX_SIMULATE_SECONDS: f64 = 600.0;
 pub const MAX_SIMULATE_CONTROL: f64 = 1000.0;
+/// Smallest `object.inertia` a Simulate call may give, as a fraction of
+/// the uniform box's `mass (depth² + width²) / 12`. The adaptive
+/// integrator's work grows as the inertia shrinks (the contact equations
+/// become stiff, and for tiny inertias their solution blows up): one 0.1 s
+/// control of the paper's box at μ = 5, k = 1000 took 5 ms with the
+/// uniform inertia, 24 ms at a tenth of it, 0.24 s at a hundredth, 2.5 s
+/// at a thousandth and 11 s at 10⁻⁶ kg m². (A Control session's
+/// fixed-step integration costs the same at any inertia.)
+pub const MIN_SIMULATE_INERTIA_FRACTION: f64 = 0.1;
+/// Computation one Simulate call may take, s of wall time, checked after
+/// each control: the bounds above keep ordinary calls far below it (600 s
+/// of the default box simulate in about 0.03 s), but the integrator's work
+/// depends on the speeds the controls reach and the stiffness of the
+/// friction. A call over it is refused with RESOURCE_EXHAUSTED.
+pub const MAX_SIMULATE_COMPUTE_S: f64 = 10.0;
 
 fn finite(field: &str, v: f64) -> Result<f64, ParamError> {
     if v.is_finite() {
@@ -435,6 +450,22 @@ impl SimulateInput {
     ) -> Result<Self, ParamError> {
         let config =
             config_from_proto(r.config.as_ref(), defaults).map_err(|e| e.under("config"))?;
+        if let Some(inertia) = config.object.inertia {
+            let o = &config.object;
+            let least =
+                MIN_SIMULATE_INERTIA_FRACTION * o.mass * (o.depth * o.depth + o.width * o.width)
+                    / 12.0;
+            if inertia < least {
+                return Err(ParamError::new(
+                    "config.object.inertia",
+                    format!(
+                        "Simulate needs at least {MIN_SIMULATE_INERTIA_FRACTION} of the uniform box's \
+                         inertia, {least:e} kg m² here (the integration's work grows as the inertia \
+                         shrinks), got {inertia}"
+                    ),
+                ));
+            }
+        }
         let x0 = state_field("x0", &r.x0)?;
         if r.controls.len() > MAX_SIMULATE_CONTROLS {
             return Err(ParamError::new(
@@ -1126,6 +1157,16 @@ mod tests {
             ),
             (sim(state9(), vec![u(5e3, 0.0)], 0.1), "controls[0].a"),
             (sim(state9(), vec![u(0.0, 0.0); 601], 1.0), "controls"),
+            (
+                pb::SimulateRequest {
+                    config: Some(object(pb::ObjectParams {
+                        inertia: Some(1e-6),
+                        ..Default::default()
+                    })),
+                    ..sim(state9(), vec![u(0.0, 0.0)], 0.1)
+                },
+                "config.object.inertia",
+            ),
             (
                 sim(state9(), vec![u(0.0, 0.0); MAX_SIMULATE_CONTROLS + 1], 0.1),
                 "controls",
