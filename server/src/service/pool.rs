@@ -3,11 +3,26 @@
 //! responses back by id, pins sessions to the least-loaded worker, and
 //! restarts a worker that dies (failing only the requests and sessions it
 //! had).
+//!
+//! A worker solves one request at a time and a solve cannot be
+//! interrupted, so the order of its work is decided here, not in the pipe:
+//! each worker has a [`Queue`] and at most one request (`Open`, `Step`,
+//! `Plan`) written to the process at a time. Steps of sessions that leave
+//! the worker time between their steps (robots at their control rate) go
+//! first, in arrival order; then sessions' `Open`s and Plans; last the
+//! steps of sessions that keep the worker busy (a client flooding its
+//! stream). Requests whose caller has gone (a cancelled stream, a dropped
+//! Plan) are dropped before they are sent. On a worker shared by sessions,
+//! a Plan and a busy session's step may hold it for at most half the
+//! tightest step budget of the other sessions there ([`Queue::slice_ms`]):
+//! a step that arrives while it runs still has half its budget. Plans
+//! prefer a worker without sessions, where they keep their whole budget,
+//! and new sessions avoid a worker a Plan holds.
 
 use std::collections::HashMap;
 use std::path::PathBuf;
 use std::process::Stdio;
-use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
@@ -70,10 +85,302 @@ struct Slot {
     live: Mutex<Option<Live>>,
     /// The generation that died last and why (sessions of it watch this).
     died: watch::Sender<(u64, String)>,
-    /// Sessions pinned to this slot.
-    sessions: AtomicUsize,
-    /// One-shot calls in flight.
-    inflight: AtomicUsize,
+    /// The work waiting for this worker, and the sessions pinned to it.
+    /// Lock order: `queue` before `live`.
+    queue: Mutex<Queue>,
+}
+
+impl Slot {
+    /// (sessions pinned here, one-shot requests waiting or running here).
+    fn load(&self) -> (usize, usize) {
+        let q = lock(&self.queue);
+        (q.sessions(), q.one_shots())
+    }
+
+    /// Whether the worker runs a one-shot request that may hold it for
+    /// more than `ms` from now.
+    fn held_longer_than(&self, ms: f64) -> bool {
+        lock(&self.queue)
+            .one_shot_until()
+            .is_some_and(|until| until > Instant::now() + Duration::from_secs_f64(ms / 1e3))
+    }
+}
+
+/// Whose work a queued request is: a session's (its `Open` and its
+/// steps) or one-shot work (`Plan`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Lane {
+    Session(u64),
+    OneShot,
+}
+
+/// A request waiting for its worker.
+struct Job {
+    id: u64,
+    lane: Lane,
+    /// Whether it is a session's step (not its `Open`).
+    step: bool,
+    /// The worker generation it is for (`None`: any).
+    generation: Option<u64>,
+    /// Arrival order.
+    order: u64,
+    body: request::Body,
+    reply: oneshot::Sender<Reply>,
+}
+
+/// The request the worker process is working on.
+struct Running {
+    id: u64,
+    lane: Lane,
+    step: bool,
+    since: Instant,
+    /// Its budget, for one-shot work (when it ends at the latest).
+    budget: Option<Duration>,
+}
+
+/// A session whose next step follows the answer to its last one within
+/// this much, on average, keeps its worker busy: a client flooding its
+/// stream, or one running lock-step as fast as it can. A robot at its
+/// control rate leaves most of a period between them (95 ms at 10 Hz).
+pub const BUSY_GAP: Duration = Duration::from_millis(5);
+
+/// The shortest slice a step or Plan is cut to on a shared worker, ms: a
+/// session with a tighter budget cannot make its neighbours' slices
+/// shorter than this.
+pub const MIN_SLICE_MS: f64 = 10.0;
+
+/// A session pinned to a worker, as its queue sees it.
+#[derive(Debug, Clone, Copy)]
+struct Flow {
+    /// Step budget (`mpc.deadline_ms`).
+    budget_ms: f64,
+    /// When its last step was answered (while it has none waiting).
+    idle_since: Option<Instant>,
+    /// Time from the answer to one step to the arrival of the next,
+    /// averaged (halved each step); unknown before its second step.
+    gap: Option<Duration>,
+}
+
+impl Flow {
+    fn busy(&self) -> bool {
+        self.gap.is_some_and(|g| g < BUSY_GAP)
+    }
+}
+
+/// One worker's waiting work. The next request is the earliest of the
+/// first class that has one:
+///
+/// 1. steps of sessions that leave the worker time between their steps
+///    (robots at their control rate), in arrival order as if there were
+///    no queue;
+/// 2. setting-up and one-shot work: sessions' `Open`s and Plans;
+/// 3. steps of sessions that keep the worker busy ([`BUSY_GAP`]): a
+///    client that floods its stream gets what the others leave.
+///
+/// A solve cannot be interrupted, so on a worker shared by sessions the
+/// work that could delay a neighbour past its budget is cut to a slice
+/// ([`Queue::slice_ms`]): every Plan, and the steps of busy sessions. A
+/// session's first step (a cold start, the longest kind) is not cut.
+#[derive(Default)]
+struct Queue {
+    waiting: Vec<Job>,
+    running: Option<Running>,
+    /// The sessions pinned here, by id.
+    sessions: HashMap<u64, Flow>,
+    arrivals: u64,
+}
+
+impl Queue {
+    /// A session is pinned here with step budget `budget_ms`.
+    fn open(&mut self, session: u64, budget_ms: f64) {
+        self.sessions.insert(
+            session,
+            Flow {
+                budget_ms,
+                idle_since: None,
+                gap: None,
+            },
+        );
+    }
+
+    /// A session is gone: its waiting requests are dropped unsent.
+    fn close(&mut self, session: u64) {
+        self.sessions.remove(&session);
+        self.waiting.retain(|j| j.lane != Lane::Session(session));
+    }
+
+    fn sessions(&self) -> usize {
+        self.sessions.len()
+    }
+
+    fn one_shots(&self) -> usize {
+        let running = self
+            .running
+            .as_ref()
+            .is_some_and(|r| r.lane == Lane::OneShot);
+        usize::from(running)
+            + self
+                .waiting
+                .iter()
+                .filter(|j| j.lane == Lane::OneShot)
+                .count()
+    }
+
+    fn busy(&self, lane: Lane) -> bool {
+        match lane {
+            Lane::Session(s) => self.sessions.get(&s).is_some_and(Flow::busy),
+            Lane::OneShot => false,
+        }
+    }
+
+    fn push(
+        &mut self,
+        id: u64,
+        lane: Lane,
+        generation: Option<u64>,
+        body: request::Body,
+        reply: oneshot::Sender<Reply>,
+        now: Instant,
+    ) {
+        let step = matches!(body, request::Body::Step(_));
+        if let (Lane::Session(s), true) = (lane, step) {
+            if let Some(f) = self.sessions.get_mut(&s) {
+                if let Some(idle) = f.idle_since.take() {
+                    let gap = now.saturating_duration_since(idle);
+                    f.gap = Some(f.gap.map_or(gap, |g| (g + gap) / 2));
+                }
+            }
+        }
+        self.arrivals += 1;
+        self.waiting.push(Job {
+            id,
+            lane,
+            step,
+            generation,
+            order: self.arrivals,
+            body,
+            reply,
+        });
+    }
+
+    /// The next request to send, if the worker is free (see [`Queue`]).
+    /// Requests nobody waits for any more are dropped on the way.
+    fn next(&mut self) -> Option<Job> {
+        if self.running.is_some() {
+            return None;
+        }
+        self.waiting.retain(|j| !j.reply.is_closed());
+        let class = |j: &Job| match (j.lane, j.step) {
+            (Lane::Session(_), true) if self.busy(j.lane) => 2,
+            (Lane::Session(_), true) => 0,
+            _ => 1,
+        };
+        let i = self
+            .waiting
+            .iter()
+            .enumerate()
+            .min_by_key(|(_, j)| (class(j), j.order))?
+            .0;
+        Some(self.waiting.swap_remove(i))
+    }
+
+    /// Request `id` of `lane` (from [`Queue::next`]; `step`: a session's
+    /// step) was written to the worker at `now`; `budget`: how long it may
+    /// take, if known.
+    fn started(&mut self, id: u64, lane: Lane, step: bool, budget: Option<Duration>, now: Instant) {
+        self.running = Some(Running {
+            id,
+            lane,
+            step,
+            since: now,
+            budget,
+        });
+    }
+
+    /// When the running one-shot request ends at the latest.
+    fn one_shot_until(&self) -> Option<Instant> {
+        self.running
+            .as_ref()
+            .filter(|r| r.lane == Lane::OneShot)
+            .and_then(|r| r.budget.map(|b| r.since + b))
+    }
+
+    /// The answer to request `id` arrived at `now`; true when it was the
+    /// running one.
+    fn finished(&mut self, id: u64, now: Instant) -> bool {
+        match self.running.take() {
+            Some(r) if r.id == id => {
+                if let (Lane::Session(s), true) = (r.lane, r.step) {
+                    // A closed session's flow stays closed.
+                    if let Some(f) = self.sessions.get_mut(&s) {
+                        f.idle_since = Some(now);
+                    }
+                }
+                true
+            }
+            other => {
+                self.running = other;
+                false
+            }
+        }
+    }
+
+    /// The worker process is gone: nothing runs on it any more.
+    fn reset(&mut self) {
+        self.running = None;
+    }
+
+    /// The longest a request of `lane` may hold this worker, ms, if it is
+    /// to be cut: half the tightest step budget of the other sessions
+    /// pinned here (at least [`MIN_SLICE_MS`]), so that a step arriving
+    /// while it runs keeps half its budget. One-shot work is cut whenever
+    /// sessions are pinned here; a session's step only when others are and
+    /// the session keeps the worker busy. (A session's first, cold step is
+    /// not cut: cutting it cost 20 sessions ramping up at 10 Hz on 2
+    /// workers 4 to 63 misses per 3800 replies, against 0 to 4.) `None`:
+    /// not cut.
+    fn slice_ms(&self, lane: Lane) -> Option<f64> {
+        if let Lane::Session(_) = lane {
+            if self.sessions.len() < 2 || !self.busy(lane) {
+                return None;
+            }
+        }
+        self.sessions
+            .iter()
+            .filter(|(id, _)| lane != Lane::Session(**id))
+            .map(|(_, f)| f.budget_ms)
+            .reduce(f64::min)
+            .map(|b| (b / 2.0).max(MIN_SLICE_MS))
+    }
+}
+
+/// Cuts the budget of `body` (a Plan or a step) to `slice_ms` from now.
+fn cut_to_slice(body: &mut request::Body, slice_ms: f64) {
+    match body {
+        request::Body::Plan(p) => cap_plan_budget(p, slice_ms),
+        request::Body::Step(s) => {
+            let end = wire::monotonic_ns().saturating_add((slice_ms * 1e6) as u64);
+            if s.deadline_monotonic_ns == 0 || s.deadline_monotonic_ns > end {
+                s.deadline_monotonic_ns = end;
+            }
+        }
+        _ => {}
+    }
+}
+
+/// Caps the solve budget of a Plan to `cap_ms`.
+fn cap_plan_budget(p: &mut wire::PlanCall, cap_ms: f64) {
+    if let Some(m) = p.config.as_mut().and_then(|c| c.mpc.as_mut()) {
+        let given = m.deadline_ms.unwrap_or(f64::INFINITY);
+        if given > cap_ms {
+            tracing::debug!(
+                deadline_ms = given,
+                cap_ms,
+                "plan on a worker with live sessions: budget cut to a slice"
+            );
+            m.deadline_ms = Some(cap_ms);
+        }
+    }
 }
 
 pub struct Pool {
@@ -113,14 +420,19 @@ impl Pin {
 
     pub async fn call(&self, body: request::Body) -> Reply {
         self.pool
-            .call(&self.slot, Some(self.generation), body)
+            .call(
+                &self.slot,
+                Some(self.generation),
+                Lane::Session(self.session),
+                body,
+            )
             .await
     }
 }
 
 impl Drop for Pin {
     fn drop(&mut self) {
-        self.slot.sessions.fetch_sub(1, Ordering::Relaxed);
+        lock(&self.slot.queue).close(self.session);
         // Best effort: a dead or restarted worker has forgotten it anyway.
         self.pool.send_only(
             &self.slot,
@@ -147,8 +459,7 @@ impl Pool {
                         index,
                         live: Mutex::new(None),
                         died: watch::channel((0, String::new())).0,
-                        sessions: AtomicUsize::new(0),
-                        inflight: AtomicUsize::new(0),
+                        queue: Mutex::new(Queue::default()),
                     })
                 })
                 .collect(),
@@ -196,18 +507,26 @@ impl Pool {
             .count()
     }
 
-    /// Opens a session on the least-loaded live worker.
+    /// Opens a session on the least-loaded live worker: one not held by a
+    /// long Plan (its first step would wait for it: a solve cannot be
+    /// interrupted), then the fewest sessions and one-shot requests.
     pub async fn open_session(
         self: &Arc<Self>,
         session: u64,
         config: freepush_proto::v1::Config,
     ) -> Result<Pin, WorkerError> {
+        let budget_ms = config
+            .mpc
+            .as_ref()
+            .and_then(|m| m.deadline_ms)
+            .unwrap_or(freepush_config::mpc::MAX_DEADLINE_MS);
         let slot = self
             .least_loaded(|s| {
-                s.sessions.load(Ordering::Relaxed) * 4 + s.inflight.load(Ordering::Relaxed)
+                let (sessions, one_shots) = s.load();
+                (s.held_longer_than(budget_ms / 2.0), sessions + one_shots)
             })
             .ok_or_else(|| WorkerError::Gone("no solver worker is available".into()))?;
-        slot.sessions.fetch_add(1, Ordering::Relaxed);
+        lock(&slot.queue).open(session, budget_ms);
         let (generation, pid) = match lock(&slot.live).as_ref() {
             Some(l) => (l.generation, l.pid),
             None => (u64::MAX, 0),
@@ -232,20 +551,22 @@ impl Pool {
         }
     }
 
-    /// A one-shot call on the least-busy live worker.
+    /// A one-shot call, preferably on a live worker without sessions (the
+    /// fewest one-shot requests there), else on the one with the fewest
+    /// sessions; it waits its turn there behind session steps
+    /// ([`Queue`]) and its budget is capped while sessions share the
+    /// worker ([`Queue::slice_ms`]).
     pub async fn call_any(&self, body: request::Body) -> Reply {
         let slot = self
             .least_loaded(|s| {
-                s.inflight.load(Ordering::Relaxed) * 4 + s.sessions.load(Ordering::Relaxed)
+                let (sessions, one_shots) = s.load();
+                (sessions > 0, one_shots, sessions)
             })
             .ok_or_else(|| WorkerError::Gone("no solver worker is available".into()))?;
-        slot.inflight.fetch_add(1, Ordering::Relaxed);
-        let out = self.call(&slot, None, body).await;
-        slot.inflight.fetch_sub(1, Ordering::Relaxed);
-        out
+        self.call(&slot, None, Lane::OneShot, body).await
     }
 
-    fn least_loaded(&self, load: impl Fn(&Slot) -> usize) -> Option<Arc<Slot>> {
+    fn least_loaded<K: Ord>(&self, load: impl Fn(&Slot) -> K) -> Option<Arc<Slot>> {
         self.slots
             .iter()
             .filter(|s| lock(&s.live).is_some())
@@ -253,32 +574,30 @@ impl Pool {
             .cloned()
     }
 
-    async fn call(&self, slot: &Slot, generation: Option<u64>, body: request::Body) -> Reply {
+    /// Queues `body` for `slot`'s worker (of `generation`, or any) and
+    /// waits for the answer. Dropping the future before the request is
+    /// sent withdraws it.
+    async fn call(
+        &self,
+        slot: &Slot,
+        generation: Option<u64>,
+        lane: Lane,
+        body: request::Body,
+    ) -> Reply {
         let id = self.next_id.fetch_add(1, Ordering::Relaxed);
         let (tx, rx) = oneshot::channel();
         {
-            let mut live = lock(&slot.live);
-            let Some(l) = live
-                .as_mut()
+            let live = lock(&slot.live);
+            if live
+                .as_ref()
                 .filter(|l| generation.is_none_or(|g| g == l.generation))
-            else {
-                return Err(WorkerError::Gone(format!(
-                    "solver worker {} died; this session's controller was lost",
-                    slot.index
-                )));
-            };
-            let frame = wire::frame(&wire::Request {
-                id,
-                body: Some(body),
-            });
-            if l.tx.send(frame).is_err() {
-                return Err(WorkerError::Gone(format!(
-                    "solver worker {} is not reachable",
-                    slot.index
-                )));
+                .is_none()
+            {
+                return Err(gone(slot));
             }
-            l.pending.insert(id, tx);
         }
+        lock(&slot.queue).push(id, lane, generation, body, tx, Instant::now());
+        self.pump(slot);
         match rx.await {
             Ok(reply) => reply,
             Err(_) => Err(WorkerError::Gone(format!(
@@ -286,6 +605,77 @@ impl Pool {
                 slot.index
             ))),
         }
+    }
+
+    /// Sends `slot`'s next queued request if its worker is free.
+    fn pump(&self, slot: &Slot) {
+        let mut q = lock(&slot.queue);
+        while let Some(job) = q.next() {
+            let Job {
+                id,
+                lane,
+                step,
+                generation,
+                mut body,
+                reply,
+                ..
+            } = job;
+            let mut live = lock(&slot.live);
+            let Some(l) = live
+                .as_mut()
+                .filter(|l| generation.is_none_or(|g| g == l.generation))
+            else {
+                let _ = reply.send(Err(gone(slot)));
+                continue;
+            };
+            if let Some(slice) = q.slice_ms(lane) {
+                cut_to_slice(&mut body, slice);
+            }
+            let budget = match &body {
+                request::Body::Plan(p) => p
+                    .config
+                    .as_ref()
+                    .and_then(|c| c.mpc.as_ref())
+                    .and_then(|m| m.deadline_ms)
+                    .map(|ms| Duration::from_secs_f64(ms.clamp(0.0, 1e7) / 1e3)),
+                _ => None,
+            };
+            let frame = wire::frame(&wire::Request {
+                id,
+                body: Some(body),
+            });
+            if l.tx.send(frame).is_err() {
+                let _ = reply.send(Err(WorkerError::Gone(format!(
+                    "solver worker {} is not reachable",
+                    slot.index
+                ))));
+                continue;
+            }
+            l.pending.insert(id, reply);
+            q.started(id, lane, step, budget, Instant::now());
+        }
+    }
+
+    /// Sends `body` at once, outside the queue (the start-up ping), and
+    /// waits for its answer.
+    async fn call_now(&self, slot: &Slot, generation: u64, body: request::Body) -> Reply {
+        let id = self.next_id.fetch_add(1, Ordering::Relaxed);
+        let (tx, rx) = oneshot::channel();
+        {
+            let mut live = lock(&slot.live);
+            let Some(l) = live.as_mut().filter(|l| l.generation == generation) else {
+                return Err(gone(slot));
+            };
+            let frame = wire::frame(&wire::Request {
+                id,
+                body: Some(body),
+            });
+            if l.tx.send(frame).is_err() {
+                return Err(gone(slot));
+            }
+            l.pending.insert(id, tx);
+        }
+        rx.await.unwrap_or_else(|_| Err(gone(slot)))
     }
 
     fn send_only(&self, slot: &Slot, generation: u64, body: request::Body) {
@@ -315,6 +705,13 @@ impl Pool {
             }
         }
     }
+}
+
+fn gone(slot: &Slot) -> WorkerError {
+    WorkerError::Gone(format!(
+        "solver worker {} died; this session's controller was lost",
+        slot.index
+    ))
 }
 
 fn unexpected(body: &response::Body) -> WorkerError {
@@ -392,6 +789,7 @@ async fn supervise(
             // Dropping stdin closes the pipe: the worker exits.
         });
         let reader_slot = slot.clone();
+        let reader_pool = pool.clone();
         let mut reader = tokio::spawn(async move {
             loop {
                 match wire::read_frame(&mut stdout).await {
@@ -419,6 +817,9 @@ async fn supervise(
                             };
                             let _ = w.send(reply);
                         }
+                        if lock(&reader_slot.queue).finished(resp.id, Instant::now()) {
+                            reader_pool.pump(&reader_slot);
+                        }
                     }
                     Ok(None) => return "closed its output".to_string(),
                     Err(e) => return format!("output failed: {e}"),
@@ -428,9 +829,9 @@ async fn supervise(
         // Start-up check.
         if let Some(r) = ready.take() {
             let ping = pool
-                .call(
+                .call_now(
                     &slot,
-                    Some(generation),
+                    generation,
                     request::Body::Ping(wire::Ping { payload: vec![] }),
                 )
                 .await;
@@ -447,6 +848,8 @@ async fn supervise(
             generation,
             "solver worker running"
         );
+        // Work queued while the slot had no process.
+        pool.pump(&slot);
 
         let mut shutting_down = false;
         let why = tokio::select! {
@@ -458,6 +861,9 @@ async fn supervise(
             .take()
             .map(|l| l.pending)
             .unwrap_or_default();
+        // What was queued for it fails with it (`pump` finds no process).
+        lock(&slot.queue).reset();
+        pool.pump(&slot);
         if shutting_down {
             slot.died
                 .send_replace((generation, "the server is shutting down".into()));
@@ -510,5 +916,255 @@ async fn supervise(
         } else {
             backoff = Duration::from_millis(100);
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn step(session: u64) -> request::Body {
+        request::Body::Step(wire::Step {
+            session,
+            ..Default::default()
+        })
+    }
+
+    fn open(session: u64) -> request::Body {
+        request::Body::Open(wire::Open {
+            session,
+            config: None,
+        })
+    }
+
+    fn plan(deadline_ms: f64) -> request::Body {
+        request::Body::Plan(wire::PlanCall {
+            config: Some(freepush_proto::v1::Config {
+                mpc: Some(freepush_proto::v1::MpcSettings {
+                    deadline_ms: Some(deadline_ms),
+                    ..Default::default()
+                }),
+                ..Default::default()
+            }),
+            ..Default::default()
+        })
+    }
+
+    /// A queue on a clock of its own; the receivers stand for the waiting callers.
+    struct Sim {
+        q: Queue,
+        now: Instant,
+        callers: Vec<oneshot::Receiver<Reply>>,
+    }
+
+    impl Sim {
+        fn new(sessions: &[(u64, f64)]) -> Self {
+            let mut q = Queue::default();
+            for &(s, budget) in sessions {
+                q.open(s, budget);
+            }
+            Sim {
+                q,
+                now: Instant::now(),
+                callers: Vec::new(),
+            }
+        }
+
+        fn push(&mut self, id: u64, lane: Lane, body: request::Body) {
+            let (tx, rx) = oneshot::channel();
+            self.q.push(id, lane, None, body, tx, self.now);
+            self.callers.push(rx);
+        }
+
+        fn wait(&mut self, ms: u64) {
+            self.now += Duration::from_millis(ms);
+        }
+
+        /// Runs the next request for `ms` of worker time; its id.
+        fn run(&mut self, ms: u64) -> Option<u64> {
+            let job = self.q.next()?;
+            self.q.started(job.id, job.lane, job.step, None, self.now);
+            assert!(self.q.next().is_none(), "one request at a time");
+            self.wait(ms);
+            assert!(self.q.finished(job.id, self.now));
+            Some(job.id)
+        }
+    }
+
+    /// Session `s` floods: `rounds` steps of `ms`, each asked for at once.
+    fn flood(sim: &mut Sim, s: u64, rounds: u64, ms: u64) {
+        for k in 0..rounds {
+            sim.push(s * 1000 + k, Lane::Session(s), step(s));
+            sim.run(ms);
+        }
+    }
+
+    #[test]
+    fn a_robot_goes_before_the_sessions_keeping_the_worker_busy() {
+        let mut sim = Sim::new(&[(1, 50.0), (2, 50.0), (3, 50.0), (4, 50.0)]);
+        // Session 4 is a robot: a step, then most of a period of nothing.
+        for k in 0..3 {
+            sim.push(400 + k, Lane::Session(4), step(4));
+            sim.run(3);
+            sim.wait(97);
+        }
+        // Sessions 1..=3 flood: each asks for its next step as soon as the
+        // last one is answered, so each always has one waiting.
+        for s in 1..=3 {
+            sim.push(s * 100, Lane::Session(s), step(s));
+        }
+        for k in 1..=9 {
+            let id = sim.run(40).unwrap();
+            let s = id / 100;
+            sim.push(s * 100 + k, Lane::Session(s), step(s));
+        }
+        // The robot's step arrives behind three waiting ones: it goes next.
+        sim.push(499, Lane::Session(4), step(4));
+        assert_eq!(sim.run(3), Some(499));
+        // The busy ones then take turns in arrival order.
+        let rest: Vec<_> = (0..3)
+            .filter_map(|_| sim.run(40).map(|id| id / 100))
+            .collect();
+        assert_eq!(rest, vec![1, 2, 3]);
+    }
+
+    #[test]
+    fn robots_are_served_in_arrival_order_whatever_their_steps_cost() {
+        let mut sim = Sim::new(&[(1, 50.0), (2, 50.0), (3, 50.0)]);
+        // A 45 ms cold step, then robots at 10 Hz.
+        sim.push(1, Lane::Session(1), step(1));
+        sim.run(45);
+        sim.wait(55);
+        for (id, s) in [(2, 1), (3, 2), (4, 3)] {
+            sim.push(id, Lane::Session(s), step(s));
+        }
+        let order: Vec<_> = (0..3).filter_map(|_| sim.run(4)).collect();
+        assert_eq!(order, vec![2, 3, 4]);
+    }
+
+    #[test]
+    fn requests_whose_caller_left_are_dropped_unsent() {
+        let mut sim = Sim::new(&[(1, 50.0), (2, 50.0)]);
+        sim.push(1, Lane::Session(1), step(1));
+        sim.push(2, Lane::Session(2), step(2));
+        sim.push(3, Lane::OneShot, plan(50.0));
+        sim.callers.remove(0); // the first caller leaves
+        sim.push(4, Lane::Session(1), step(1));
+        sim.q.close(1);
+        let mut sent = Vec::new();
+        while let Some(id) = sim.run(1) {
+            sent.push(id);
+        }
+        assert_eq!(sent, vec![2, 3]);
+        assert_eq!(sim.q.sessions(), 1);
+    }
+
+    #[test]
+    fn plans_and_opens_wait_behind_robots_but_not_behind_busy_sessions() {
+        let mut sim = Sim::new(&[(1, 50.0), (2, 50.0), (3, 50.0)]);
+        sim.push(1, Lane::OneShot, plan(10_000.0));
+        sim.push(2, Lane::Session(3), open(3));
+        sim.push(3, Lane::Session(1), step(1));
+        // The robot's step first, though it came last.
+        assert_eq!(sim.run(5), Some(3));
+        assert_eq!(sim.run(25), Some(1));
+        assert_eq!(sim.run(2), Some(2));
+        assert_eq!(sim.q.one_shots(), 0);
+        // Session 2 keeps the worker busy: a Plan goes before its next step.
+        flood(&mut sim, 2, 3, 30);
+        sim.push(30, Lane::Session(2), step(2));
+        sim.push(31, Lane::OneShot, plan(10_000.0));
+        assert_eq!(sim.q.one_shots(), 1);
+        assert_eq!(sim.run(25), Some(31));
+        assert_eq!(sim.run(5), Some(30));
+    }
+
+    #[test]
+    fn plans_on_a_worker_with_sessions_get_half_the_tightest_budget() {
+        let mut q = Queue::default();
+        assert_eq!(q.slice_ms(Lane::OneShot), None);
+        q.open(1, 50.0);
+        q.open(2, 400.0);
+        assert_eq!(q.slice_ms(Lane::OneShot), Some(25.0));
+        // A tiny budget does not make the slices tinier than the floor.
+        q.open(3, 1.0);
+        assert_eq!(q.slice_ms(Lane::OneShot), Some(MIN_SLICE_MS));
+        q.close(3);
+        let mut body = plan(10_000.0);
+        cut_to_slice(&mut body, q.slice_ms(Lane::OneShot).unwrap());
+        let request::Body::Plan(p) = &body else {
+            unreachable!()
+        };
+        assert_eq!(
+            p.config.as_ref().unwrap().mpc.as_ref().unwrap().deadline_ms,
+            Some(25.0)
+        );
+        // A shorter budget stays.
+        let mut body = plan(10.0);
+        cut_to_slice(&mut body, 25.0);
+        let request::Body::Plan(p) = &body else {
+            unreachable!()
+        };
+        assert_eq!(
+            p.config.as_ref().unwrap().mpc.as_ref().unwrap().deadline_ms,
+            Some(10.0)
+        );
+    }
+
+    #[test]
+    fn only_a_busy_session_on_a_shared_worker_has_its_steps_cut() {
+        let mut sim = Sim::new(&[(1, 50.0)]);
+        // Alone on the worker: never cut, however busy.
+        flood(&mut sim, 1, 5, 40);
+        assert!(sim.q.busy(Lane::Session(1)));
+        assert_eq!(sim.q.slice_ms(Lane::Session(1)), None);
+        // A robot arrives: its first (cold) step is not cut, nor are its
+        // later ones; the busy session's are, to half the robot's budget.
+        sim.q.open(2, 50.0);
+        assert_eq!(sim.q.slice_ms(Lane::Session(2)), None);
+        for k in 0..3 {
+            sim.push(200 + k, Lane::Session(2), step(2));
+            sim.run(40);
+            sim.wait(60);
+            assert_eq!(sim.q.slice_ms(Lane::Session(2)), None);
+        }
+        assert_eq!(sim.q.slice_ms(Lane::Session(1)), Some(25.0));
+        // Once it leaves time between its steps it is not cut any more.
+        for k in 0..3 {
+            sim.push(10 + k, Lane::Session(1), step(1));
+            sim.run(40);
+            sim.wait(100);
+        }
+        assert_eq!(sim.q.slice_ms(Lane::Session(1)), None);
+        // A cut step ends within the slice.
+        let mut body = step(1);
+        let before = wire::monotonic_ns();
+        cut_to_slice(&mut body, 25.0);
+        let request::Body::Step(s) = &body else {
+            unreachable!()
+        };
+        let left = s.deadline_monotonic_ns - before;
+        assert!((25_000_000..26_000_000).contains(&left), "{left}");
+    }
+
+    #[test]
+    fn a_running_plan_tells_how_long_it_may_hold_the_worker() {
+        let mut sim = Sim::new(&[]);
+        sim.push(1, Lane::OneShot, plan(10_000.0));
+        let job = sim.q.next().unwrap();
+        assert_eq!(sim.q.one_shot_until(), None);
+        sim.q.started(
+            job.id,
+            job.lane,
+            job.step,
+            Some(Duration::from_secs(10)),
+            sim.now,
+        );
+        assert_eq!(
+            sim.q.one_shot_until(),
+            Some(sim.now + Duration::from_secs(10))
+        );
+        assert!(sim.q.finished(1, sim.now));
+        assert_eq!(sim.q.one_shot_until(), None);
     }
 }

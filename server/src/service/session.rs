@@ -11,6 +11,14 @@
 //! without a solve, else one controller step on the worker) and sends the
 //! reply; only then does it look at the slot again. So a slow solve never
 //! builds a queue, and neither does a client that reads replies slowly.
+//!
+//! A client that floods its stream costs the front process the decoding of
+//! every message, so a stream is read at most [`READ_RATE`] messages per
+//! second (bursts of [`READ_BURST`]); beyond that the messages wait in the
+//! transport and HTTP/2 flow control holds the client back. Nothing is
+//! solved for a client that has gone: the loop checks the reply stream
+//! before each step and withdraws a step still waiting for its worker when
+//! the client leaves ([`super::pool`] drops it unsent).
 
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
@@ -39,6 +47,40 @@ pub struct SessionPermit(pub Arc<Ctx>);
 impl Drop for SessionPermit {
     fn drop(&mut self) {
         self.0.active_streams.close();
+    }
+}
+
+/// Messages a Control stream is read at, at most, per second (sustained):
+/// ten times the fastest control loop worth planning for, far below what
+/// a flooding client could make the front decode.
+pub const READ_RATE: f64 = 1000.0;
+/// Messages read at once beyond [`READ_RATE`] (a burst after a pause).
+pub const READ_BURST: f64 = 100.0;
+
+/// A token bucket: how long to wait before reading the next message.
+struct ReadRate {
+    tokens: f64,
+    last: Instant,
+}
+
+impl ReadRate {
+    fn new(now: Instant) -> Self {
+        Self {
+            tokens: READ_BURST,
+            last: now,
+        }
+    }
+
+    /// Takes one message's token at `now`; the wait until it is earned.
+    fn take(&mut self, now: Instant) -> Duration {
+        let earned = now.saturating_duration_since(self.last).as_secs_f64() * READ_RATE;
+        self.tokens = (self.tokens + earned).min(READ_BURST) - 1.0;
+        self.last = now;
+        if self.tokens >= 0.0 {
+            Duration::ZERO
+        } else {
+            Duration::from_secs_f64(-self.tokens / READ_RATE)
+        }
     }
 }
 
@@ -211,7 +253,12 @@ async fn read_loop(
     id: u64,
 ) {
     let mut previous: Option<(Observation, ContactEstimate)> = None;
+    let mut rate = ReadRate::new(Instant::now());
     loop {
+        let wait = rate.take(Instant::now());
+        if !wait.is_zero() {
+            tokio::time::sleep(wait).await;
+        }
         let msg = match inbound.message().await {
             Ok(Some(m)) => m,
             Ok(None) => break,
@@ -235,6 +282,11 @@ async fn read_loop(
                 };
                 let estimate =
                     model.estimate(&checked.observation, previous.as_ref().map(|(o, e)| (o, e)));
+                if let Err(e) = rates_in_bounds(&estimate, &checked.observation, previous.as_ref())
+                {
+                    inbox.fail(convert::invalid_argument(e));
+                    return;
+                }
                 previous = Some((checked.observation, estimate));
                 let replaced = lock(&inbox.slot)
                     .pending
@@ -276,6 +328,37 @@ async fn read_loop(
     inbox.close();
 }
 
+/// The contact rates of `estimate` are finite and at most
+/// [`convert::MAX_MAGNITUDE`], like every state value a request may give:
+/// rates by finite difference over a tiny time step (client clocks a few
+/// ulps apart) would reach the solver as 10³⁰⁰ or infinity.
+fn rates_in_bounds(
+    estimate: &ContactEstimate,
+    obs: &Observation,
+    previous: Option<&(Observation, ContactEstimate)>,
+) -> Result<(), ParamError> {
+    use freepush_model::state::ix;
+    let rates = [estimate.state[ix::PHI_DOT], estimate.state[ix::D_DOT]];
+    if rates
+        .iter()
+        .all(|r| r.is_finite() && r.abs() <= convert::MAX_MAGNITUDE)
+    {
+        return Ok(());
+    }
+    let gap = previous.map_or(f64::NAN, |(p, _)| obs.time - p.time);
+    Err(ParamError::new(
+        "observation.client_time",
+        format!(
+            "{} s after the previous observation: the rates derived from the two \
+             (φ̇ = {:e}, ḋ = {:e}) are beyond {:e}",
+            gap,
+            rates[0],
+            rates[1],
+            convert::MAX_MAGNITUDE
+        ),
+    ))
+}
+
 async fn process_loop(
     ctx: &Ctx,
     setup: &SessionSetup,
@@ -314,7 +397,15 @@ async fn process_loop(
             Next::End => return Ok(replies),
             Next::Fail(e) => return Err(e),
         };
-        let mut reply = answer(ctx, setup, pin, &p, goal, id).await?;
+        // Nothing is solved for a client that has gone; a step still
+        // waiting for the worker is withdrawn when it goes.
+        if out.is_closed() {
+            return Ok(replies);
+        }
+        let mut reply = tokio::select! {
+            r = answer(ctx, setup, pin, &p, goal, id) => r?,
+            _ = out.closed() => return Ok(replies),
+        };
         reply.dropped_observations = lock(&inbox.slot).dropped;
         let server_time = p.received.elapsed();
         reply.server_time_us = micros(server_time);
@@ -422,4 +513,61 @@ async fn answer(
     reply.adjusted_fields = r.adjustments.into_iter().map(|a| a.field).collect();
     reply.plan = r.plan;
     Ok(reply)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn rates_from_observations_a_few_ulps_apart_are_refused() {
+        let model = crate::Config::default().model();
+        let at = |time: f64, y: f64| Observation {
+            time,
+            robot: [0.0, y, 0.0],
+            v: 0.0,
+            omega: 0.0,
+            object: model.object_pose(&[0.0; 9]),
+            object_twist: None,
+        };
+        let first = at(0.0, 0.0);
+        let e0 = model.estimate(&first, None);
+        let previous = Some((first, e0));
+        for (time, ok) in [(0.1, true), (1e-6, true), (1e-300, false), (5e-324, false)] {
+            let second = at(time, 0.01);
+            let e1 = model.estimate(&second, previous.as_ref().map(|(o, e)| (o, e)));
+            let checked = rates_in_bounds(&e1, &second, previous.as_ref());
+            assert_eq!(checked.is_ok(), ok, "{time}: {e1:?}");
+            if let Err(e) = checked {
+                assert_eq!(e.field, "observation.client_time");
+            }
+        }
+    }
+
+    #[test]
+    fn reading_is_limited_to_the_rate_after_a_burst() {
+        let t0 = Instant::now();
+        let mut r = ReadRate::new(t0);
+        for _ in 0..READ_BURST as usize {
+            assert_eq!(r.take(t0), Duration::ZERO);
+        }
+        // The burst is spent: one message per 1/READ_RATE s.
+        let wait = r.take(t0);
+        assert!(
+            (wait.as_secs_f64() - 1.0 / READ_RATE).abs() < 1e-9,
+            "{wait:?}"
+        );
+        let t1 = t0 + wait;
+        let wait = r.take(t1);
+        assert!(
+            (wait.as_secs_f64() - 1.0 / READ_RATE).abs() < 1e-9,
+            "{wait:?}"
+        );
+        // A second's pause earns the burst back, no more.
+        let t2 = t1 + Duration::from_secs(1);
+        for _ in 0..READ_BURST as usize {
+            assert_eq!(r.take(t2), Duration::ZERO);
+        }
+        assert!(r.take(t2) > Duration::ZERO);
+    }
 }
