@@ -79,6 +79,8 @@ pub struct Server {
     port: u16,
     stdout: Option<JoinHandle<String>>,
     stderr: Arc<Mutex<VecDeque<String>>>,
+    /// Every log line that mentions a panic, however long the log grows.
+    panics: Arc<Mutex<Vec<String>>>,
     status: Option<ExitStatus>,
 }
 
@@ -113,10 +115,18 @@ impl Server {
         let mut child = cmd.spawn().expect("spawn freepush-server");
 
         let stderr = Arc::new(Mutex::new(VecDeque::new()));
+        let panics = Arc::new(Mutex::new(Vec::new()));
         let err = child.stderr.take().expect("stderr is piped");
         let buf = Arc::clone(&stderr);
+        let panic_lines = Arc::clone(&panics);
         std::thread::spawn(move || {
             for line in BufReader::new(err).lines().map_while(Result::ok) {
+                if line.contains("panicked") {
+                    panic_lines
+                        .lock()
+                        .unwrap_or_else(|p| p.into_inner())
+                        .push(line.clone());
+                }
                 let mut b = buf.lock().unwrap_or_else(|p| p.into_inner());
                 if b.len() == STDERR_LINES {
                     b.pop_front();
@@ -142,6 +152,7 @@ impl Server {
             port: 0,
             stdout: Some(stdout),
             stderr,
+            panics,
             status: None,
         };
         let line = match rx.recv_timeout(Duration::from_secs(30)) {
@@ -253,6 +264,20 @@ impl Server {
         handle.join().expect("stdout reader")
     }
 
+    /// Every line of the server's log (front and workers) so far that
+    /// contains "panicked", from the start (not only the buffered tail).
+    pub fn panics(&self) -> Vec<String> {
+        self.panics
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .clone()
+    }
+
+    /// The front process's resident set size (`VmRSS`), bytes.
+    pub fn rss_bytes(&self) -> u64 {
+        rss_bytes(self.pid())
+    }
+
     /// The buffered stderr lines (the log).
     pub fn stderr_tail(&self) -> String {
         let b = self.stderr.lock().unwrap_or_else(|p| p.into_inner());
@@ -311,6 +336,18 @@ pub fn children(pid: u32) -> Vec<u32> {
     }
     out.sort();
     out
+}
+
+/// `VmRSS` of process `pid` from `/proc/<pid>/status`, bytes.
+pub fn rss_bytes(pid: u32) -> u64 {
+    let status =
+        std::fs::read_to_string(format!("/proc/{pid}/status")).expect("/proc/<pid>/status");
+    let kb: u64 = status
+        .lines()
+        .find_map(|l| l.strip_prefix("VmRSS:"))
+        .and_then(|v| v.trim().trim_end_matches("kB").trim().parse().ok())
+        .expect("VmRSS in /proc/<pid>/status");
+    kb * 1024
 }
 
 /// Whether process `pid` exists and is not a zombie.
