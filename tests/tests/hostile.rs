@@ -31,6 +31,8 @@ use tonic_types::StatusExt;
 
 /// How long the good robot streams, s (the hostile corpus runs within).
 const GOOD_SECONDS: f64 = 40.0;
+/// The good robot's horizon (see [`good_robot`]).
+const GOOD_HORIZON: u32 = 20;
 const WORKERS: &str = "2";
 const MAX_SESSIONS: usize = 24;
 
@@ -41,10 +43,16 @@ struct GoodRun {
     server_ms: Vec<f64>,
 }
 
-/// A 10 Hz closed loop on the model plant with the default configuration,
+/// A 10 Hz closed loop on the model plant with the default 50 ms budget,
 /// pushing towards a goal too far to reach, for `seconds` of wall time.
+/// Its horizon is short (N = 20, about a millisecond a step here) so
+/// that its misses measure how the server shares the workers, not how
+/// fast a machine shared with other jobs happens to solve.
 async fn good_robot(mut grpc: FreePushClient<Channel>, seconds: f64) -> GoodRun {
-    let config = pb::Config::default();
+    let config = mpc(pb::MpcSettings {
+        horizon: Some(GOOD_HORIZON),
+        ..Default::default()
+    });
     let mut plant = model_plant(&config);
     let goal = goal_ahead(&config, 30.0, 0.0);
     let mut s = Stream::session(&mut grpc, session_config(&config, goal, "good robot"))
