@@ -124,6 +124,6 @@ fn pushes_reach_their_goals_when_the_plant_differs_from_the_model() {
     let mut truth = config.object;
     truth.inertia = Some(1.5 * config.object.inertia());
     truth.mu = 0.6;
-    truth.friction_steepness = 3.0;
+    truth.friction_steepness = 3.0 * config.object.friction_steepness;
     run_all(config, truth, 3);
 }

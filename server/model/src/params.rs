@@ -156,7 +156,13 @@ pub struct ObjectParams {
     pub inertia: Option<f64>,
     /// Ground friction coefficient μ_g. Default 0.4.
     pub mu: f64,
-    /// Steepness k of the friction sigmoid, s/m. Default 1 (the paper's).
+    /// Steepness k of the friction sigmoid, s/m. Default 3, chosen on the
+    /// physics plant (BENCHMARKS.md section 4): with the paper's k = 1 the
+    /// model box coasts on after a push that a real floor stops at once
+    /// (at 0.1 m/s the sigmoid gives 5 % of Coulomb friction, at k = 3
+    /// 15 %), and the realistic rows missed four of thirteen goals by
+    /// 6-7 cm; k = 3 reached all of them. Steeper (k = 10) is not better
+    /// and needs more RK4 substeps.
     pub friction_steepness: f64,
     /// Friction law. Default `tanh` (the paper's).
     pub friction_model: FrictionModel,
@@ -170,7 +176,7 @@ impl Default for ObjectParams {
             mass: 1.5,
             inertia: None,
             mu: 0.4,
-            friction_steepness: 1.0,
+            friction_steepness: 3.0,
             friction_model: FrictionModel::Tanh,
         }
     }
