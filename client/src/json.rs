@@ -109,7 +109,20 @@ pub fn stats_reply(s: &pb::StatsReply) -> Value {
             "solve": latency(&x.solve),
             "server": latency(&x.server),
             "worker": x.worker,
+            "demand": x.demand,
+            "demand_measured": x.demand_measured,
         })).collect::<Vec<_>>(),
+        "workers": s.workers.iter().map(|w| json!({
+            "index": w.index,
+            "alive": w.alive,
+            "utilisation": w.utilisation,
+            "demand": w.demand,
+            "sessions": w.sessions,
+        })).collect::<Vec<_>>(),
+        "target_utilisation": s.target_utilisation,
+        "refused_at_capacity": s.refused_at_capacity,
+        "refused_max_sessions": s.refused_max_sessions,
+        "step_ms_per_interval": s.step_ms_per_interval,
     })
 }
 

@@ -4,6 +4,11 @@
 //! applying the latest command they have received, as a robot would. When
 //! a robot's box reaches its goal it gets a new one, so the solver stays
 //! busy for the whole run. The run is bounded by its duration.
+//!
+//! A robot whose session the server refuses with `RESOURCE_EXHAUSTED`
+//! (admission control, or `--max-sessions`) before any reply is counted as
+//! refused, not as an error: the report says how many were admitted, and
+//! the misses are those of the admitted ones.
 
 use std::collections::BTreeMap;
 use std::time::{Duration, Instant};
@@ -39,7 +44,14 @@ pub struct LoadOptions {
 /// The summary of a load run.
 #[derive(Debug, Clone, Serialize)]
 pub struct LoadReport {
+    /// Robots requested.
     pub sessions: usize,
+    /// Robots whose session the server took (not refused).
+    pub admitted: usize,
+    /// Robots refused with RESOURCE_EXHAUSTED before their first reply.
+    pub refused: u64,
+    /// The distinct refusal messages (at most [`MAX_MESSAGES`]).
+    pub refusal_messages: Vec<String>,
     pub rate_hz: f64,
     pub duration_s: f64,
     pub observations: u64,
@@ -51,11 +63,13 @@ pub struct LoadReport {
     /// Solver time.
     pub solve_ms: pb::LatencySummary,
     pub deadline_misses: u64,
+    /// Deadline misses over replies, in [0, 1].
+    pub miss_share: f64,
     /// Observations the server skipped because a newer one arrived.
     pub dropped_observations: u64,
     /// Observations that got no reply of their own (dropped or in flight at the end).
     pub unanswered: u64,
-    /// Sessions that ended with an error.
+    /// Sessions that ended with an error (refusals not counted).
     pub errors: u64,
     pub error_messages: Vec<String>,
     /// Goals reached (each robot gets a new goal after reaching one).
@@ -77,8 +91,12 @@ pub struct RobotLine {
     pub deadline_misses: u64,
     pub on_time_share: f64,
     pub goals_reached: u64,
+    pub refused: bool,
     pub error: Option<String>,
 }
+
+/// Distinct messages kept in a report.
+pub const MAX_MESSAGES: usize = 5;
 
 #[derive(Default)]
 struct RobotResult {
@@ -90,6 +108,8 @@ struct RobotResult {
     deadline_misses: u64,
     dropped: u64,
     error: Option<String>,
+    /// The server refused the session with RESOURCE_EXHAUSTED (its message).
+    refused: Option<String>,
     goals_reached: u64,
     /// Replies with a fresh plan made in time.
     on_time: u64,
@@ -97,6 +117,16 @@ struct RobotResult {
 }
 
 impl RobotResult {
+    /// Books a failure: a refusal when it is RESOURCE_EXHAUSTED before
+    /// any reply, else an error.
+    fn fail(&mut self, e: crate::Error) {
+        if self.replies == 0 && e.code() == Some(tonic::Code::ResourceExhausted) {
+            self.refused = Some(e.message().unwrap_or_default().to_string());
+        } else {
+            self.error = Some(e.to_string());
+        }
+    }
+
     /// Books one reply; `goal_changed` is when the goal last moved with no
     /// on-time plan since.
     fn reply(&mut self, r: &pb::ControlReply, goal_changed: &mut Option<Instant>) {
@@ -172,7 +202,7 @@ async fn robot(client: Client, i: usize, options: LoadOptions, end: Instant) -> 
     let session = match client.session(session_config).await {
         Ok(s) => s,
         Err(e) => {
-            out.error = Some(e.to_string());
+            out.fail(e);
             return out;
         }
     };
@@ -228,7 +258,7 @@ async fn robot(client: Client, i: usize, options: LoadOptions, end: Instant) -> 
                     break;
                 }
                 Err(e) => {
-                    out.error = Some(e.to_string());
+                    out.fail(e);
                     break;
                 }
             }
@@ -236,7 +266,7 @@ async fn robot(client: Client, i: usize, options: LoadOptions, end: Instant) -> 
     }
     // Half-close and collect what is still in flight (briefly).
     tx.close();
-    if out.error.is_none() {
+    if out.error.is_none() && out.refused.is_none() {
         let drain = async {
             while let Ok(Some(r)) = rx.next_reply().await {
                 if let Some(t) = sent_at.remove(&r.seq) {
@@ -271,13 +301,23 @@ pub async fn run(client: &Client, options: LoadOptions) -> LoadReport {
         }
         l.summary()
     };
-    let mut error_messages: Vec<String> = results.iter().filter_map(|r| r.error.clone()).collect();
-    error_messages.sort();
-    error_messages.dedup();
+    let distinct = |f: fn(&RobotResult) -> Option<String>| {
+        let mut m: Vec<String> = results.iter().filter_map(f).collect();
+        m.sort();
+        m.dedup();
+        m.truncate(MAX_MESSAGES);
+        m
+    };
+    let error_messages = distinct(|r| r.error.clone());
+    let refused = results.iter().filter(|r| r.refused.is_some()).count();
     let observations: u64 = results.iter().map(|r| r.observations).sum();
     let replies: u64 = results.iter().map(|r| r.replies).sum();
+    let deadline_misses = results.iter().map(|r| r.deadline_misses).sum();
     LoadReport {
         sessions: options.sessions,
+        admitted: options.sessions - refused,
+        refused: refused as u64,
+        refusal_messages: distinct(|r| r.refused.clone()),
         rate_hz: options.rate_hz,
         duration_s: start.elapsed().as_secs_f64(),
         observations,
@@ -285,7 +325,8 @@ pub async fn run(client: &Client, options: LoadOptions) -> LoadReport {
         round_trip_ms: all(|r| &r.round_trip),
         server_ms: all(|r| &r.server),
         solve_ms: all(|r| &r.solve),
-        deadline_misses: results.iter().map(|r| r.deadline_misses).sum(),
+        deadline_misses,
+        miss_share: share(deadline_misses, replies),
         dropped_observations: results.iter().map(|r| r.dropped).sum(),
         unanswered: observations.saturating_sub(replies),
         errors: results.iter().filter(|r| r.error.is_some()).count() as u64,
@@ -302,6 +343,7 @@ pub async fn run(client: &Client, options: LoadOptions) -> LoadReport {
                 deadline_misses: r.deadline_misses,
                 on_time_share: share(r.on_time, r.replies),
                 goals_reached: r.goals_reached,
+                refused: r.refused.is_some(),
                 error: r.error.clone(),
             })
             .collect(),
@@ -348,6 +390,31 @@ mod tests {
         assert_eq!((r.replies, r.deadline_misses, r.on_time), (2, 1, 1));
         assert_eq!(r.goal_change_to_plan.count(), 1);
         assert_eq!(share(r.on_time, r.replies), 0.5);
+    }
+
+    #[test]
+    fn a_resource_exhausted_before_any_reply_is_a_refusal() {
+        let exhausted = || crate::Error::Status {
+            code: tonic::Code::ResourceExhausted,
+            message: "the server is at capacity".into(),
+        };
+        let mut r = RobotResult::default();
+        r.fail(exhausted());
+        assert_eq!(r.refused.as_deref(), Some("the server is at capacity"));
+        assert!(r.error.is_none());
+        // After a reply it is an error of an admitted session.
+        let mut r = RobotResult::default();
+        r.reply(&pb::ControlReply::default(), &mut None);
+        r.fail(exhausted());
+        assert!(r.refused.is_none());
+        assert!(r.error.is_some());
+        // Another code is an error.
+        let mut r = RobotResult::default();
+        r.fail(crate::Error::Status {
+            code: tonic::Code::Internal,
+            message: "x".into(),
+        });
+        assert!(r.refused.is_none() && r.error.is_some());
     }
 
     #[test]

@@ -594,6 +594,13 @@ async fn run(command: Command, local: Option<String>) -> Result<bool, Failure> {
                     client.address()
                 );
                 println!(
+                    "admitted {} of {}, refused {} (RESOURCE_EXHAUSTED)",
+                    report.admitted, report.sessions, report.refused
+                );
+                for m in &report.refusal_messages {
+                    println!("refused: {m}");
+                }
+                println!(
                     "observations {}, replies {} (unanswered {}), goals reached {}",
                     report.observations, report.replies, report.unanswered, report.goals_reached
                 );
@@ -601,8 +608,9 @@ async fn run(command: Command, local: Option<String>) -> Result<bool, Failure> {
                 println!("server:     {}", brief(&report.server_ms));
                 println!("solve:      {}", brief(&report.solve_ms));
                 println!(
-                    "deadline misses {}, on time {:.2} %, dropped observations {}, errors {}",
+                    "deadline misses {} ({:.2} % of replies), on time {:.2} %, dropped observations {}, errors {}",
                     report.deadline_misses,
+                    100.0 * report.miss_share,
                     100.0 * report.on_time_share,
                     report.dropped_observations,
                     report.errors

@@ -6,13 +6,15 @@
 //! small framed protocol ([`protocol`]): Ipopt/MUMPS serialise solves within
 //! a process, so parallelism needs processes. Each Control stream's
 //! controller lives on one worker, pinned there when the stream is
-//! configured. Health (`grpc.health.v1`) and reflection (v1 and v1alpha) are
+//! configured, if admission control finds room for it on a worker
+//! ([`capacity`]). Health (`grpc.health.v1`) and reflection (v1 and v1alpha) are
 //! served beside it, and Prometheus text on `--metrics-listen` ([`metrics`]).
 //!
 //! This module holds the service itself ([`Shared`] and the `FreePush`
 //! methods); [`serve`](mod@serve) runs the process around it: options,
 //! logging, binding, the worker pool, signals, drain and shutdown.
 
+mod capacity;
 pub mod convert;
 mod metrics;
 mod pool;
@@ -105,7 +107,8 @@ impl Shared {
 
     /// The Prometheus text exposition (`GET /metrics`).
     fn prometheus(&self) -> String {
-        self.stats.prometheus(self.pool.alive(), self.pool.len())
+        self.stats
+            .prometheus(&self.pool.snapshot(), self.pool.target_utilisation())
     }
 }
 
@@ -295,7 +298,13 @@ impl FreePush for FreePushService {
         &self,
         _request: Request<pb::StatsRequest>,
     ) -> Result<Response<pb::StatsReply>, Status> {
-        Ok(Response::new(self.0.stats.reply()))
+        let pool = &self.0.pool;
+        let mut reply = self
+            .0
+            .stats
+            .reply(&pool.snapshot(), pool.target_utilisation());
+        reply.step_ms_per_interval = pool.interval_cost_ms().unwrap_or(0.0);
+        Ok(Response::new(reply))
     }
 }
 

@@ -31,6 +31,7 @@ use tokio::io::AsyncWriteExt;
 use tokio::process::{Child, Command};
 use tokio::sync::{mpsc, oneshot, watch};
 
+use super::capacity::{self, BusyWindow, Refusal, SessionLoad, WorkerLoad};
 use super::protocol::{self as wire, request, response};
 use super::stats::Stats;
 use super::worker::WORKER_INDEX_ENV;
@@ -41,6 +42,9 @@ pub enum WorkerError {
     /// The worker died (or was being restarted) before answering.
     #[error("{0}")]
     Gone(String),
+    /// Admission refused the session: the workers are at capacity.
+    #[error("{0}")]
+    AtCapacity(Refusal),
     /// The worker answered with an error.
     #[error("{message}")]
     Failed {
@@ -54,6 +58,7 @@ impl From<WorkerError> for tonic::Status {
     fn from(e: WorkerError) -> Self {
         match e {
             WorkerError::Gone(m) => tonic::Status::unavailable(m),
+            WorkerError::AtCapacity(r) => tonic::Status::resource_exhausted(r.to_string()),
             WorkerError::Failed {
                 kind: wire::FailureKind::InvalidArgument,
                 field,
@@ -97,12 +102,20 @@ impl Slot {
         (q.sessions(), q.one_shots())
     }
 
-    /// Whether the worker runs a one-shot request that may hold it for
-    /// more than `ms` from now.
-    fn held_longer_than(&self, ms: f64) -> bool {
-        lock(&self.queue)
-            .one_shot_until()
-            .is_some_and(|until| until > Instant::now() + Duration::from_secs_f64(ms / 1e3))
+    /// This worker as admission sees it at `now`; `held`: whether a
+    /// one-shot request may hold it for more than `hold_ms` from now.
+    fn admission_load(&self, now: Instant, hold_ms: f64, cost: Option<f64>) -> WorkerLoad {
+        let alive = lock(&self.live).is_some();
+        let q = lock(&self.queue);
+        WorkerLoad {
+            index: self.index,
+            sessions: q.sessions(),
+            demand: q.demand(now, cost),
+            alive,
+            held: q
+                .one_shot_until()
+                .is_some_and(|until| until > now + Duration::from_secs_f64(hold_ms / 1e3)),
+        }
     }
 }
 
@@ -120,6 +133,8 @@ struct Job {
     lane: Lane,
     /// Whether it is a session's step (not its `Open`).
     step: bool,
+    /// A step's deadline (monotonic ns; 0: none).
+    deadline_ns: u64,
     /// The worker generation it is for (`None`: any).
     generation: Option<u64>,
     /// Arrival order.
@@ -150,7 +165,7 @@ pub const BUSY_GAP: Duration = Duration::from_millis(5);
 pub const MIN_SLICE_MS: f64 = 10.0;
 
 /// A session pinned to a worker, as its queue sees it.
-#[derive(Debug, Clone, Copy)]
+#[derive(Debug, Clone)]
 struct Flow {
     /// Step budget (`mpc.deadline_ms`).
     budget_ms: f64,
@@ -159,6 +174,8 @@ struct Flow {
     /// Time from the answer to one step to the arrival of the next,
     /// averaged (halved each step); unknown before its second step.
     gap: Option<Duration>,
+    /// What it costs the worker.
+    load: SessionLoad,
 }
 
 impl Flow {
@@ -188,19 +205,50 @@ struct Queue {
     /// The sessions pinned here, by id.
     sessions: HashMap<u64, Flow>,
     arrivals: u64,
+    /// When the worker worked, over the last [`capacity::WINDOW`].
+    busy: BusyWindow,
+    /// Robots' steps by deadline rather than arrival.
+    edf: bool,
 }
 
 impl Queue {
     /// A session is pinned here with step budget `budget_ms`.
-    fn open(&mut self, session: u64, budget_ms: f64) {
+    fn open(&mut self, session: u64, budget_ms: f64, load: SessionLoad) {
         self.sessions.insert(
             session,
             Flow {
                 budget_ms,
                 idle_since: None,
                 gap: None,
+                load,
             },
         );
+    }
+
+    /// The share of the last [`capacity::WINDOW`] the worker was busy.
+    fn utilisation(&self, now: Instant) -> f64 {
+        self.busy.share(now, self.running.as_ref().map(|r| r.since))
+    }
+
+    /// The demand of session `s` pinned here, if it is; `cost`: the
+    /// server's mean step time per interval, ms (for the priors).
+    fn session_demand(&self, s: u64, now: Instant, cost: Option<f64>) -> Option<(f64, bool)> {
+        let f = self.sessions.get(&s)?;
+        let running = self
+            .running
+            .as_ref()
+            .filter(|r| r.lane == Lane::Session(s))
+            .map(|r| r.since);
+        Some((f.load.demand(now, running, cost), f.load.measured(now)))
+    }
+
+    /// The sessions' demand here, summed.
+    fn demand(&self, now: Instant, cost: Option<f64>) -> f64 {
+        self.sessions
+            .keys()
+            .filter_map(|&s| self.session_demand(s, now, cost))
+            .map(|(d, _)| d)
+            .sum()
     }
 
     /// A session is gone: its waiting requests are dropped unsent.
@@ -243,6 +291,10 @@ impl Queue {
         now: Instant,
     ) {
         let step = matches!(body, request::Body::Step(_));
+        let deadline_ns = match &body {
+            request::Body::Step(s) => s.deadline_monotonic_ns,
+            _ => 0,
+        };
         if let (Lane::Session(s), true) = (lane, step) {
             if let Some(f) = self.sessions.get_mut(&s) {
                 if let Some(idle) = f.idle_since.take() {
@@ -256,6 +308,7 @@ impl Queue {
             id,
             lane,
             step,
+            deadline_ns,
             generation,
             order: self.arrivals,
             body,
@@ -275,11 +328,20 @@ impl Queue {
             (Lane::Session(_), true) => 0,
             _ => 1,
         };
+        let key = |j: &Job| {
+            let c = class(j);
+            let deadline = if self.edf && c == 0 && j.deadline_ns > 0 {
+                j.deadline_ns
+            } else {
+                0
+            };
+            (c, deadline, j.order)
+        };
         let i = self
             .waiting
             .iter()
             .enumerate()
-            .min_by_key(|(_, j)| (class(j), j.order))?
+            .min_by_key(|(_, j)| key(j))?
             .0;
         Some(self.waiting.swap_remove(i))
     }
@@ -305,22 +367,34 @@ impl Queue {
             .and_then(|r| r.budget.map(|b| r.since + b))
     }
 
-    /// The answer to request `id` arrived at `now`; true when it was the
-    /// running one.
-    fn finished(&mut self, id: u64, now: Instant) -> bool {
+    /// The answer to request `id` arrived at `now`: `None` when it was not
+    /// the running one, else, for a session's warm step (after its first
+    /// [`capacity::WARM_AFTER_STEPS`]), the time it took per horizon
+    /// interval, ms.
+    fn finished(&mut self, id: u64, now: Instant) -> Option<Option<f64>> {
         match self.running.take() {
             Some(r) if r.id == id => {
-                if let (Lane::Session(s), true) = (r.lane, r.step) {
+                self.busy.record(r.since, now);
+                let mut per_interval = None;
+                if let Lane::Session(s) = r.lane {
                     // A closed session's flow stays closed.
                     if let Some(f) = self.sessions.get_mut(&s) {
-                        f.idle_since = Some(now);
+                        f.load.worked(r.since, now, r.step);
+                        if r.step {
+                            f.idle_since = Some(now);
+                        }
+                        if r.step && f.load.steps() > capacity::WARM_AFTER_STEPS {
+                            let took = now.saturating_duration_since(r.since);
+                            per_interval =
+                                Some(took.as_secs_f64() * 1e3 / f64::from(f.load.horizon.max(1)));
+                        }
                     }
                 }
-                true
+                Some(per_interval)
             }
             other => {
                 self.running = other;
-                false
+                None
             }
         }
     }
@@ -392,6 +466,30 @@ pub struct Pool {
     shutdown: watch::Sender<bool>,
     supervisors: Mutex<Vec<tokio::task::JoinHandle<()>>>,
     stats: Arc<Stats>,
+    /// Capacity of each worker for sessions' demand (`--target-utilisation`).
+    target_utilisation: f64,
+    /// Held while a session is placed, so that two arriving at once are
+    /// admitted against each other's demand.
+    placing: Mutex<()>,
+    /// Mean step time per horizon interval, ms, over the recent steps of
+    /// all sessions (exponentially weighted); `None` before the first.
+    interval_cost_ms: Mutex<Option<f64>>,
+}
+
+/// Weight of the newest step in [`Pool::interval_cost_ms`].
+const INTERVAL_COST_WEIGHT: f64 = 0.02;
+
+/// One worker's load, for `GetStats` and `/metrics`.
+#[derive(Debug, Clone)]
+pub struct WorkerSnapshot {
+    pub index: usize,
+    pub alive: bool,
+    /// Busy share of the last [`capacity::WINDOW`].
+    pub utilisation: f64,
+    /// Its sessions' demand, summed.
+    pub demand: f64,
+    /// (session, demand, whether measured) of the sessions pinned here.
+    pub sessions: Vec<(u64, f64, bool)>,
 }
 
 /// A session's place on a worker; unpins on drop.
@@ -450,7 +548,9 @@ impl Pool {
         n: usize,
         log_env: Vec<(String, String)>,
         stats: Arc<Stats>,
+        target_utilisation: f64,
     ) -> Result<Arc<Pool>, String> {
+        let edf = std::env::var("FREEPUSH_QUEUE_ORDER").is_ok_and(|v| v == "edf");
         let exe = std::env::current_exe().map_err(|e| format!("locating the executable: {e}"))?;
         let pool = Arc::new(Pool {
             slots: (0..n)
@@ -459,7 +559,10 @@ impl Pool {
                         index,
                         live: Mutex::new(None),
                         died: watch::channel((0, String::new())).0,
-                        queue: Mutex::new(Queue::default()),
+                        queue: Mutex::new(Queue {
+                            edf,
+                            ..Queue::default()
+                        }),
                     })
                 })
                 .collect(),
@@ -470,6 +573,9 @@ impl Pool {
             shutdown: watch::channel(false).0,
             supervisors: Mutex::new(Vec::new()),
             stats,
+            target_utilisation,
+            placing: Mutex::new(()),
+            interval_cost_ms: Mutex::new(None),
         });
         let mut ready = Vec::new();
         for slot in &pool.slots {
@@ -500,33 +606,82 @@ impl Pool {
             .collect()
     }
 
-    pub fn alive(&self) -> usize {
-        self.slots
-            .iter()
-            .filter(|s| lock(&s.live).is_some())
-            .count()
+    pub fn target_utilisation(&self) -> f64 {
+        self.target_utilisation
     }
 
-    /// Opens a session on the least-loaded live worker: one not held by a
-    /// long Plan (its first step would wait for it: a solve cannot be
-    /// interrupted), then the fewest sessions and one-shot requests.
+    /// Each worker's utilisation and its sessions' demand now.
+    pub fn snapshot(&self) -> Vec<WorkerSnapshot> {
+        let now = Instant::now();
+        let cost = self.interval_cost_ms();
+        self.slots
+            .iter()
+            .map(|s| {
+                let alive = lock(&s.live).is_some();
+                let q = lock(&s.queue);
+                let sessions: Vec<(u64, f64, bool)> = q
+                    .sessions
+                    .keys()
+                    .filter_map(|&id| q.session_demand(id, now, cost).map(|(d, m)| (id, d, m)))
+                    .collect();
+                WorkerSnapshot {
+                    index: s.index,
+                    alive,
+                    utilisation: q.utilisation(now),
+                    demand: sessions.iter().map(|(_, d, _)| d).sum(),
+                    sessions,
+                }
+            })
+            .collect()
+    }
+
+    /// Mean step time per horizon interval of the recent steps, ms.
+    pub fn interval_cost_ms(&self) -> Option<f64> {
+        *lock(&self.interval_cost_ms)
+    }
+
+    fn observe_interval_cost(&self, ms: f64) {
+        let mut c = lock(&self.interval_cost_ms);
+        *c = Some(c.map_or(ms, |old| old + INTERVAL_COST_WEIGHT * (ms - old)));
+    }
+
+    /// Opens a session, if admitted ([`capacity::admit`]: it must fit
+    /// within the target utilisation of the worker it goes to, by the
+    /// measured demand of the sessions there and its own prior), on the
+    /// live worker with the least demand, avoiding one held by a long
+    /// Plan (its first step would wait for it: a solve cannot be
+    /// interrupted).
     pub async fn open_session(
         self: &Arc<Self>,
         session: u64,
         config: freepush_proto::v1::Config,
     ) -> Result<Pin, WorkerError> {
-        let budget_ms = config
-            .mpc
-            .as_ref()
-            .and_then(|m| m.deadline_ms)
+        let mpc = config.mpc.clone().unwrap_or_default();
+        let defaults = freepush_config::MpcSettings::default();
+        let budget_ms = mpc
+            .deadline_ms
             .unwrap_or(freepush_config::mpc::MAX_DEADLINE_MS);
-        let slot = self
-            .least_loaded(|s| {
-                let (sessions, one_shots) = s.load();
-                (s.held_longer_than(budget_ms / 2.0), sessions + one_shots)
-            })
-            .ok_or_else(|| WorkerError::Gone("no solver worker is available".into()))?;
-        lock(&slot.queue).open(session, budget_ms);
+        let slot = {
+            let _placing = lock(&self.placing);
+            let now = Instant::now();
+            let cost = self.interval_cost_ms();
+            let load = SessionLoad::new(
+                now,
+                mpc.horizon.unwrap_or(defaults.horizon as u32),
+                mpc.dt.unwrap_or(defaults.dt),
+            );
+            let loads: Vec<WorkerLoad> = self
+                .slots
+                .iter()
+                .map(|s| s.admission_load(now, budget_ms / 2.0, cost))
+                .collect();
+            let index = capacity::admit(&loads, load.prior(cost), self.target_utilisation)
+                .ok_or_else(|| WorkerError::Gone("no solver worker is available".into()))?
+                .map_err(WorkerError::AtCapacity)?;
+            let slot = self.slots[index].clone();
+            lock(&slot.queue).open(session, budget_ms, load);
+            slot
+        };
         let (generation, pid) = match lock(&slot.live).as_ref() {
             Some(l) => (l.generation, l.pid),
             None => (u64::MAX, 0),
@@ -817,7 +972,11 @@ async fn supervise(
                             };
                             let _ = w.send(reply);
                         }
-                        if lock(&reader_slot.queue).finished(resp.id, Instant::now()) {
+                        let done = lock(&reader_slot.queue).finished(resp.id, Instant::now());
+                        if let Some(per_interval) = done {
+                            if let Some(ms) = per_interval {
+                                reader_pool.observe_interval_cost(ms);
+                            }
                             reader_pool.pump(&reader_slot);
                         }
                     }
@@ -923,6 +1082,10 @@ async fn supervise(
 mod tests {
     use super::*;
 
+    fn load() -> SessionLoad {
+        SessionLoad::new(Instant::now(), 50, 0.1)
+    }
+
     fn step(session: u64) -> request::Body {
         request::Body::Step(wire::Step {
             session,
@@ -961,7 +1124,7 @@ mod tests {
         fn new(sessions: &[(u64, f64)]) -> Self {
             let mut q = Queue::default();
             for &(s, budget) in sessions {
-                q.open(s, budget);
+                q.open(s, budget, load());
             }
             Sim {
                 q,
@@ -986,7 +1149,7 @@ mod tests {
             self.q.started(job.id, job.lane, job.step, None, self.now);
             assert!(self.q.next().is_none(), "one request at a time");
             self.wait(ms);
-            assert!(self.q.finished(job.id, self.now));
+            assert!(self.q.finished(job.id, self.now).is_some());
             Some(job.id)
         }
     }
@@ -1083,11 +1246,11 @@ mod tests {
     fn plans_on_a_worker_with_sessions_get_half_the_tightest_budget() {
         let mut q = Queue::default();
         assert_eq!(q.slice_ms(Lane::OneShot), None);
-        q.open(1, 50.0);
-        q.open(2, 400.0);
+        q.open(1, 50.0, load());
+        q.open(2, 400.0, load());
         assert_eq!(q.slice_ms(Lane::OneShot), Some(25.0));
         // A tiny budget does not make the slices tinier than the floor.
-        q.open(3, 1.0);
+        q.open(3, 1.0, load());
         assert_eq!(q.slice_ms(Lane::OneShot), Some(MIN_SLICE_MS));
         q.close(3);
         let mut body = plan(10_000.0);
@@ -1120,7 +1283,7 @@ mod tests {
         assert_eq!(sim.q.slice_ms(Lane::Session(1)), None);
         // A robot arrives: its first (cold) step is not cut, nor are its
         // later ones; the busy session's are, to half the robot's budget.
-        sim.q.open(2, 50.0);
+        sim.q.open(2, 50.0, load());
         assert_eq!(sim.q.slice_ms(Lane::Session(2)), None);
         for k in 0..3 {
             sim.push(200 + k, Lane::Session(2), step(2));
@@ -1164,7 +1327,7 @@ mod tests {
             sim.q.one_shot_until(),
             Some(sim.now + Duration::from_secs(10))
         );
-        assert!(sim.q.finished(1, sim.now));
+        assert!(sim.q.finished(1, sim.now).is_some());
         assert_eq!(sim.q.one_shot_until(), None);
     }
 }

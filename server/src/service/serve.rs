@@ -58,6 +58,13 @@ pub struct ServeArgs {
     /// Largest gRPC message accepted or sent, bytes.
     #[arg(long, env = "FREEPUSH_MAX_MESSAGE_BYTES", default_value_t = 1 << 20, value_parser = clap::value_parser!(u32).range(1024..))]
     pub max_message_bytes: u32,
+    /// Admission control: the share of each solver worker's time the
+    /// sessions pinned to it may take, by their measured demand (step rate
+    /// times mean step time) and a new session's prior; a Control stream
+    /// that would push its worker past it is refused with
+    /// RESOURCE_EXHAUSTED. In (0, 1].
+    #[arg(long, env = "FREEPUSH_TARGET_UTILISATION", default_value_t = super::capacity::DEFAULT_TARGET_UTILISATION)]
+    pub target_utilisation: f64,
     /// Solve deadline when a client's config leaves mpc.deadline_ms unset, ms.
     #[arg(long, env = "FREEPUSH_DEFAULT_DEADLINE_MS", default_value_t = 50.0)]
     pub default_deadline_ms: f64,
@@ -83,6 +90,12 @@ impl ServeArgs {
             return Err(CliError::Input(format!(
                 "--default-deadline-ms: must be finite and > 0, got {}",
                 self.default_deadline_ms
+            )));
+        }
+        if !(self.target_utilisation > 0.0 && self.target_utilisation <= 1.0) {
+            return Err(CliError::Input(format!(
+                "--target-utilisation: must be in (0, 1], got {}",
+                self.target_utilisation
             )));
         }
         if !(self.drain_timeout_s.is_finite() && self.drain_timeout_s >= 0.0) {
@@ -213,9 +226,14 @@ async fn run(args: ServeArgs) -> Result<(), CliError> {
         None => std::thread::available_parallelism().map_or(1, |n| n.get()),
     };
     let stats = Arc::new(Stats::new());
-    let pool = Pool::start(workers, worker_env(&args), stats.clone())
-        .await
-        .map_err(CliError::Runtime)?;
+    let pool = Pool::start(
+        workers,
+        worker_env(&args),
+        stats.clone(),
+        args.target_utilisation,
+    )
+    .await
+    .map_err(CliError::Runtime)?;
     let shared = Arc::new(Shared::new(
         pool.clone(),
         stats,
@@ -240,6 +258,7 @@ async fn run(args: ServeArgs) -> Result<(), CliError> {
         workers,
         worker_pids = ?pool.pids(),
         max_sessions = args.max_sessions,
+        target_utilisation = args.target_utilisation,
         default_deadline_ms = args.default_deadline_ms,
         "freepush-server ready"
     );

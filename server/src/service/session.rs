@@ -186,6 +186,12 @@ pub async fn run(
     let config = convert::config_to_proto(&setup.config);
     let mut pin = match ctx.pool.open_session(id, config).await {
         Ok(p) => p,
+        Err(e @ super::pool::WorkerError::AtCapacity(_)) => {
+            ctx.stats.session_refused_at_capacity();
+            tracing::info!(session = id, name = %setup.name, error = %e, "session refused: at capacity");
+            let _ = out.send(Err(e.into())).await;
+            return;
+        }
         Err(e) => {
             tracing::warn!(session = id, error = %e, "session could not be opened on a worker");
             let _ = out.send(Err(e.into())).await;

@@ -1,6 +1,7 @@
 //! Counters and latency histograms (HdrHistogram, microseconds) for the
-//! server and each live session, as `GetStats` replies and as Prometheus
-//! text.
+//! server and each live session, with the workers' utilisation and the
+//! sessions' demand ([`super::capacity`]), as `GetStats` replies and as
+//! Prometheus text.
 
 use std::collections::BTreeMap;
 use std::fmt::Write;
@@ -10,7 +11,7 @@ use std::time::Duration;
 use freepush_proto::v1 as pb;
 use hdrhistogram::Histogram;
 
-use super::pool::lock;
+use super::pool::{lock, WorkerSnapshot};
 
 /// Highest latency tracked, µs (one hour); longer ones saturate.
 const MAX_US: u64 = 3_600_000_000;
@@ -115,6 +116,7 @@ struct Inner {
     simulate_calls: u64,
     worker_restarts: u64,
     rejected_sessions: u64,
+    refused_at_capacity: u64,
     transport: Latency,
 }
 
@@ -149,6 +151,7 @@ impl Stats {
                 simulate_calls: 0,
                 worker_restarts: 0,
                 rejected_sessions: 0,
+                refused_at_capacity: 0,
                 transport: Latency::new(),
             }),
         }
@@ -173,6 +176,11 @@ impl Stats {
 
     pub fn session_rejected(&self) {
         lock(&self.inner).rejected_sessions += 1;
+    }
+
+    /// A Control stream refused by admission control.
+    pub fn session_refused_at_capacity(&self) {
+        lock(&self.inner).refused_at_capacity += 1;
     }
 
     pub fn step(&self, session: Option<u64>, r: &StepRecord) {
@@ -221,7 +229,16 @@ impl Stats {
         lock(&self.inner).worker_restarts += 1;
     }
 
-    pub fn reply(&self) -> pb::StatsReply {
+    /// The `GetStats` reply, with the workers as `workers` shows them and
+    /// the admission target `target_utilisation`.
+    pub fn reply(&self, workers: &[WorkerSnapshot], target_utilisation: f64) -> pb::StatsReply {
+        let demand = |id: u64| {
+            workers
+                .iter()
+                .flat_map(|w| &w.sessions)
+                .find(|(s, _, _)| *s == id)
+                .map_or((0.0, false), |&(_, d, m)| (d, m))
+        };
         let s = lock(&self.inner);
         pb::StatsReply {
             solves: s.server.solves,
@@ -245,13 +262,31 @@ impl Stats {
                     solve: Some(e.counters.solve.summary()),
                     server: Some(e.counters.server.summary()),
                     worker: e.worker,
+                    demand: demand(*id).0,
+                    demand_measured: demand(*id).1,
                 })
                 .collect(),
+            workers: workers
+                .iter()
+                .map(|w| pb::WorkerStats {
+                    index: w.index as u32,
+                    alive: w.alive,
+                    utilisation: w.utilisation,
+                    demand: w.demand,
+                    sessions: w.sessions.len() as u32,
+                })
+                .collect(),
+            target_utilisation,
+            refused_at_capacity: s.refused_at_capacity,
+            refused_max_sessions: s.rejected_sessions,
+            // The pool's; the service fills it in.
+            step_ms_per_interval: 0.0,
         }
     }
 
     /// The Prometheus text exposition (format 0.0.4).
-    pub fn prometheus(&self, workers_alive: usize, workers: usize) -> String {
+    pub fn prometheus(&self, workers: &[WorkerSnapshot], target_utilisation: f64) -> String {
+        let workers_alive = workers.iter().filter(|w| w.alive).count();
         let s = lock(&self.inner);
         let mut out = String::new();
         let mut metric = |name: &str, kind: &str, help: &str, value: f64| {
@@ -320,6 +355,18 @@ impl Stats {
             s.rejected_sessions as f64,
         );
         metric(
+            "freepush_sessions_refused_at_capacity_total",
+            "counter",
+            "Control streams refused because the workers were at capacity (admission control).",
+            s.refused_at_capacity as f64,
+        );
+        metric(
+            "freepush_target_utilisation",
+            "gauge",
+            "Capacity of each worker for sessions' demand (--target-utilisation).",
+            target_utilisation,
+        );
+        metric(
             "freepush_active_sessions",
             "gauge",
             "Control sessions open now.",
@@ -335,13 +382,35 @@ impl Stats {
             "freepush_workers",
             "gauge",
             "Solver worker processes configured.",
-            workers as f64,
+            workers.len() as f64,
         );
         metric(
             "freepush_workers_alive",
             "gauge",
             "Solver worker processes running now.",
             workers_alive as f64,
+        );
+        let mut per_worker = |name: &str, help: &str, value: fn(&WorkerSnapshot) -> f64| {
+            let _ = writeln!(out, "# HELP {name} {help}");
+            let _ = writeln!(out, "# TYPE {name} gauge");
+            for w in workers {
+                let _ = writeln!(out, "{name}{{worker=\"{}\"}} {}", w.index, value(w));
+            }
+        };
+        per_worker(
+            "freepush_worker_utilisation",
+            "Share of the last 5 s the solver worker was busy.",
+            |w| w.utilisation,
+        );
+        per_worker(
+            "freepush_worker_demand",
+            "Demand of the sessions pinned to the worker (share of its time), summed.",
+            |w| w.demand,
+        );
+        per_worker(
+            "freepush_worker_sessions",
+            "Control sessions pinned to the worker.",
+            |w| w.sessions.len() as f64,
         );
         histogram_text(
             &mut out,
@@ -406,7 +475,24 @@ mod tests {
             );
         }
         stats.dropped(2);
-        let r = stats.reply();
+        let workers = [
+            WorkerSnapshot {
+                index: 0,
+                alive: true,
+                utilisation: 0.25,
+                demand: 0.125,
+                sessions: vec![(1, 0.125, true)],
+            },
+            WorkerSnapshot {
+                index: 1,
+                alive: false,
+                utilisation: 0.0,
+                demand: 0.5,
+                sessions: vec![(2, 0.5, false)],
+            },
+        ];
+        stats.session_refused_at_capacity();
+        let r = stats.reply(&workers, 0.75);
         assert_eq!((r.solves, r.failures, r.deadline_misses), (100, 1, 2));
         assert_eq!(r.dropped_observations, 1);
         assert_eq!(r.active_sessions, 2);
@@ -418,13 +504,44 @@ mod tests {
         assert_eq!(r.sessions[0].solves, 100);
         assert_eq!(r.sessions[1].dropped_observations, 1);
         assert_eq!(r.sessions[1].worker, 1);
+        assert_eq!(
+            (r.sessions[0].demand, r.sessions[0].demand_measured),
+            (0.125, true)
+        );
+        assert_eq!(
+            (r.sessions[1].demand, r.sessions[1].demand_measured),
+            (0.5, false)
+        );
+        assert_eq!(r.workers.len(), 2);
+        assert_eq!(
+            (
+                r.workers[0].utilisation,
+                r.workers[0].demand,
+                r.workers[0].sessions
+            ),
+            (0.25, 0.125, 1)
+        );
+        assert!(r.workers[0].alive && !r.workers[1].alive);
+        assert_eq!(r.target_utilisation, 0.75);
+        assert_eq!((r.refused_at_capacity, r.refused_max_sessions), (1, 0));
         stats.session_closed(1);
-        let r = stats.reply();
+        let r = stats.reply(&workers, 0.75);
         assert_eq!(r.active_sessions, 1);
         assert_eq!(r.total_sessions, 2);
         assert_eq!(r.solves, 100);
 
-        let text = stats.prometheus(2, 2);
+        let text = stats.prometheus(&workers, 0.75);
+        for line in [
+            "freepush_worker_utilisation{worker=\"0\"} 0.25\n",
+            "freepush_worker_demand{worker=\"1\"} 0.5\n",
+            "freepush_worker_sessions{worker=\"0\"} 1\n",
+            "freepush_workers 2\n",
+            "freepush_workers_alive 1\n",
+            "freepush_target_utilisation 0.75\n",
+            "freepush_sessions_refused_at_capacity_total 1\n",
+        ] {
+            assert!(text.contains(line), "{line:?} not in {text}");
+        }
         assert!(text.contains("freepush_solves_total 100\n"), "{text}");
         assert!(text.contains("freepush_active_sessions 1\n"), "{text}");
         assert!(
