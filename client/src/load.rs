@@ -236,7 +236,12 @@ async fn robot(client: Client, i: usize, options: LoadOptions, end: Instant) -> 
                 }
                 sent_at.insert(seq, Instant::now());
                 if let Err(e) = tx.send(observation_msg(seq, &plant.observe())).await {
-                    out.error = Some(e.to_string());
+                    // A stream refused before its first reply may end
+                    // while this is sent: its status says why.
+                    match tokio::time::timeout(Duration::from_secs(1), rx.next_reply()).await {
+                        Ok(Err(status)) => out.fail(status),
+                        _ => out.error = Some(e.to_string()),
+                    }
                     break;
                 }
                 out.observations += 1;

@@ -1058,10 +1058,19 @@ async fn hostile_requests_and_load_leave_the_server_and_a_good_robot_unharmed() 
         "{solved} solves in 2 s with only a 10 Hz robot left"
     );
 
-    // 4. --max-sessions: the places are all free again.
+    // 4. --max-sessions: the places are all free again. (The fillers
+    // are cheap, N = 2 at 1 Hz, so that admission control, which counts
+    // a prior for each until it is measured, takes them all.)
     {
         let mut grpc = server.grpc().await;
-        let config = pb::Config::default();
+        let config = pb::Config {
+            mpc: Some(pb::MpcSettings {
+                horizon: Some(2),
+                dt: Some(1.0),
+                ..Default::default()
+            }),
+            ..Default::default()
+        };
         let mut open = Vec::new();
         let refused = loop {
             assert!(

@@ -30,9 +30,13 @@ pub const MEASURED_AFTER: Duration = Duration::from_secs(2);
 pub const WARM_AFTER_STEPS: u64 = 3;
 
 /// Step time per horizon interval assumed before any step was measured,
-/// ms (N = 50: 12.5 ms a step; the bench's warm steps take 2-8 ms, its
-/// cold first step 36 ms).
-pub const DEFAULT_INTERVAL_COST_MS: f64 = 0.25;
+/// ms: N = 50 at 10 Hz is then 31 % of a worker with the margin. The
+/// bench's warm steps take 2-8 ms on an idle machine, but under load
+/// (40 robots arriving at once on the shared 2-core development machine)
+/// the measured mean was 0.39-0.40 ms per interval, and a lower prior
+/// admitted 5 robots per worker that then kept both workers 97-98 % busy
+/// with 96-98 % of their replies late (BENCHMARKS.md, issue 9).
+pub const DEFAULT_INTERVAL_COST_MS: f64 = 0.5;
 
 /// A new session's prior is this many times the measured mean warm step
 /// time: its first steps are cold, and a goal change costs a cold solve.

@@ -1,17 +1,20 @@
 //! The front process's side of the solver workers: spawns N
 //! `freepush-server worker` processes, sends them requests, routes their
-//! responses back by id, pins sessions to the least-loaded worker, and
-//! restarts a worker that dies (failing only the requests and sessions it
-//! had).
+//! responses back by id, admits and pins sessions by their measured
+//! demand ([`capacity`]: each queue books its worker's busy time and its
+//! sessions' share of it), and restarts a worker that dies (failing only
+//! the requests and sessions it had).
 //!
 //! A worker solves one request at a time and a solve cannot be
 //! interrupted, so the order of its work is decided here, not in the pipe:
 //! each worker has a [`Queue`] and at most one request (`Open`, `Step`,
 //! `Plan`) written to the process at a time. Steps of sessions that leave
 //! the worker time between their steps (robots at their control rate) go
-//! first, in arrival order; then sessions' `Open`s and Plans; last the
-//! steps of sessions that keep the worker busy (a client flooding its
-//! stream). Requests whose caller has gone (a cancelled stream, a dropped
+//! first, in arrival order (ordering them by deadline instead showed no
+//! gain under `freepush load`, where every robot has the same budget and
+//! so deadline order is receipt order; BENCHMARKS.md, issue 9); then
+//! sessions' `Open`s and Plans; last the steps of sessions that keep the
+//! worker busy (a client flooding its stream). Requests whose caller has gone (a cancelled stream, a dropped
 //! Plan) are dropped before they are sent. On a worker shared by sessions,
 //! a Plan and a busy session's step may hold it for at most half the
 //! tightest step budget of the other sessions there ([`Queue::slice_ms`]):
@@ -133,8 +136,6 @@ struct Job {
     lane: Lane,
     /// Whether it is a session's step (not its `Open`).
     step: bool,
-    /// A step's deadline (monotonic ns; 0: none).
-    deadline_ns: u64,
     /// The worker generation it is for (`None`: any).
     generation: Option<u64>,
     /// Arrival order.
@@ -207,8 +208,6 @@ struct Queue {
     arrivals: u64,
     /// When the worker worked, over the last [`capacity::WINDOW`].
     busy: BusyWindow,
-    /// Robots' steps by deadline rather than arrival.
-    edf: bool,
 }
 
 impl Queue {
@@ -291,10 +290,6 @@ impl Queue {
         now: Instant,
     ) {
         let step = matches!(body, request::Body::Step(_));
-        let deadline_ns = match &body {
-            request::Body::Step(s) => s.deadline_monotonic_ns,
-            _ => 0,
-        };
         if let (Lane::Session(s), true) = (lane, step) {
             if let Some(f) = self.sessions.get_mut(&s) {
                 if let Some(idle) = f.idle_since.take() {
@@ -308,7 +303,6 @@ impl Queue {
             id,
             lane,
             step,
-            deadline_ns,
             generation,
             order: self.arrivals,
             body,
@@ -328,20 +322,11 @@ impl Queue {
             (Lane::Session(_), true) => 0,
             _ => 1,
         };
-        let key = |j: &Job| {
-            let c = class(j);
-            let deadline = if self.edf && c == 0 && j.deadline_ns > 0 {
-                j.deadline_ns
-            } else {
-                0
-            };
-            (c, deadline, j.order)
-        };
         let i = self
             .waiting
             .iter()
             .enumerate()
-            .min_by_key(|(_, j)| key(j))?
+            .min_by_key(|(_, j)| (class(j), j.order))?
             .0;
         Some(self.waiting.swap_remove(i))
     }
@@ -550,7 +535,6 @@ impl Pool {
         stats: Arc<Stats>,
         target_utilisation: f64,
     ) -> Result<Arc<Pool>, String> {
-        let edf = std::env::var("FREEPUSH_QUEUE_ORDER").is_ok_and(|v| v == "edf");
         let exe = std::env::current_exe().map_err(|e| format!("locating the executable: {e}"))?;
         let pool = Arc::new(Pool {
             slots: (0..n)
@@ -559,10 +543,7 @@ impl Pool {
                         index,
                         live: Mutex::new(None),
                         died: watch::channel((0, String::new())).0,
-                        queue: Mutex::new(Queue {
-                            edf,
-                            ..Queue::default()
-                        }),
+                        queue: Mutex::new(Queue::default()),
                     })
                 })
                 .collect(),
@@ -1308,6 +1289,38 @@ mod tests {
         };
         let left = s.deadline_monotonic_ns - before;
         assert!((25_000_000..26_000_000).contains(&left), "{left}");
+    }
+
+    #[test]
+    fn the_queue_books_the_workers_busy_time_and_each_sessions_demand() {
+        let mut sim = Sim::new(&[(1, 50.0), (2, 50.0)]);
+        let opened = sim.now;
+        // Session 1 steps at 10 Hz, 5 ms a step, for 3 s; session 2 is idle.
+        for k in 0..30 {
+            sim.push(100 + k, Lane::Session(1), step(1));
+            sim.run(5);
+            sim.wait(95);
+        }
+        // A Plan of 20 ms: the worker's, no session's.
+        sim.push(7, Lane::OneShot, plan(100.0));
+        sim.run(20);
+        let now = sim.now;
+        let busy = sim.q.utilisation(now);
+        // Over the whole window, although the worker is younger.
+        assert!((busy - (30.0 * 5.0 + 20.0) / 5000.0).abs() < 1e-3, "{busy}");
+        // The session's over its 3.02 s so far: rate x step time.
+        let (d1, measured) = sim.q.session_demand(1, now, Some(0.1)).unwrap();
+        assert!(measured);
+        assert!((d1 - 150.0 / 3020.0).abs() < 1e-3, "{d1}");
+        // The idle one counts its prior, by the server's cost of the moment.
+        let (d2, measured) = sim.q.session_demand(2, now, Some(0.1)).unwrap();
+        assert!(!measured);
+        assert_eq!(d2, capacity::prior_demand(50, 0.1, Some(0.1)));
+        assert!((sim.q.demand(now, Some(0.1)) - d1 - d2).abs() < 1e-12);
+        assert!(now.duration_since(opened) < capacity::WINDOW);
+        // Closed: its demand leaves the worker's.
+        sim.q.close(1);
+        assert_eq!(sim.q.demand(now, Some(0.1)), d2);
     }
 
     #[test]
