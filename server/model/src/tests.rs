@@ -361,8 +361,9 @@ fn straight_push_keeps_the_contact_centred() {
     let u: Control = [0.3, 0.0];
     let qdd = model.contact_accelerations(&x, &u);
     assert!(qdd[0].abs() < 1e-12 && qdd[1].abs() < 1e-12);
-    let friction = 0.4 * 1.5 * crate::params::GRAVITY * (0.2_f64 / 2.0).tanh();
-    assert!((model.push_force(&x, &u) - (1.5 * 0.3 + friction)).abs() < 1e-12);
+    let o = ObjectParams::default();
+    let friction = o.mu * o.mass * crate::params::GRAVITY * (o.friction_steepness * 0.2 / 2.0).tanh();
+    assert!((model.push_force(&x, &u) - (o.mass * 0.3 + friction)).abs() < 1e-12);
 }
 
 #[test]
