@@ -5,10 +5,15 @@
 //! The loop is lock-step (observation → reply → plant step), so it runs
 //! as fast as the server answers; with [`LoopOptions::realtime`] it is
 //! paced at the control rate instead (one step per `dt` of wall time).
+//!
+//! A path session ([`run_path`]) ends when the true box reaches the path's
+//! end (within the tolerance, having made its way along it), and records
+//! the true box's lateral error to the path at every step.
 
 use std::time::{Duration, Instant};
 
 use freepush_config::convert::observation_msg;
+use freepush_config::{BoxPath, PathTracker};
 use freepush_model::Observation;
 use freepush_plant::Plant;
 use freepush_proto::latency::Latencies;
@@ -55,6 +60,8 @@ pub struct StepRecord {
     pub reply: pb::ControlReply,
     /// Wall time from sending the observation to receiving its reply, ms.
     pub round_trip_ms: f64,
+    /// Path runs: the true box's distance to the path at the observation, m.
+    pub lateral_error: Option<f64>,
 }
 
 impl StepRecord {
@@ -80,6 +87,8 @@ pub struct LoopOutcome {
     pub sim_time: f64,
     pub final_truth: Observation,
     pub goal: pb::Goal,
+    /// Path runs: the path's waypoints.
+    pub path: Option<Vec<[f64; 2]>>,
     pub steps: Vec<StepRecord>,
     /// Stream re-opens during the run (each one makes a cold solve).
     pub reconnects: u32,
@@ -115,6 +124,19 @@ impl LoopOutcome {
             .count()
     }
 
+    /// Path runs: RMSE and maximum of the true box's lateral error, m.
+    pub fn lateral_error(&self) -> Option<(f64, f64)> {
+        let errors: Vec<f64> = self.steps.iter().filter_map(|s| s.lateral_error).collect();
+        if errors.is_empty() {
+            return None;
+        }
+        let mean_square = errors.iter().map(|e| e * e).sum::<f64>() / errors.len() as f64;
+        Some((
+            mean_square.sqrt(),
+            errors.iter().copied().fold(0.0, f64::max),
+        ))
+    }
+
     /// Observations the server skipped (the last reply's session count).
     pub fn dropped(&self) -> u64 {
         self.steps
@@ -132,6 +154,36 @@ pub async fn run(
     plant: &mut dyn Plant,
     goal: pb::Goal,
     options: LoopOptions,
+    progress: impl FnMut(&StepRecord),
+) -> Result<LoopOutcome> {
+    run_target(session, plant, goal, None, options, progress).await
+}
+
+/// Pushes along `path` until the true box is at its end (within
+/// `options.tolerance`) or the time limit passes. The session's path
+/// should be `path`.
+pub async fn run_path(
+    session: &mut Session,
+    plant: &mut dyn Plant,
+    path: &BoxPath,
+    options: LoopOptions,
+    progress: impl FnMut(&StepRecord),
+) -> Result<LoopOutcome> {
+    let end = path.end_goal();
+    let goal = pb::Goal {
+        x: end[0],
+        y: end[1],
+        theta: end[2],
+    };
+    run_target(session, plant, goal, Some(path), options, progress).await
+}
+
+async fn run_target(
+    session: &mut Session,
+    plant: &mut dyn Plant,
+    goal: pb::Goal,
+    path: Option<&BoxPath>,
+    options: LoopOptions,
     mut progress: impl FnMut(&StepRecord),
 ) -> Result<LoopOutcome> {
     session.set_reply_timeout(Some(options.reply_timeout));
@@ -144,9 +196,17 @@ pub async fn run(
     });
     let mut steps = Vec::new();
     let distance = |p: [f64; 3]| (p[0] - goal.x).hypot(p[1] - goal.y);
+    let mut tracker = PathTracker::new();
+    let mut done = |p: [f64; 3]| match path {
+        None => distance(p) <= options.tolerance,
+        Some(path) => tracker
+            .observe(path, [p[0], p[1]])
+            .at_end(options.tolerance),
+    };
     let mut error = distance(plant.object_pose());
+    let mut reached = done(plant.object_pose());
     let mut seq = 0u64;
-    while error > options.tolerance && plant.time() < options.time_limit - 1e-9 {
+    while !reached && plant.time() < options.time_limit - 1e-9 {
         if let Some(t) = &mut ticker {
             t.tick().await;
         }
@@ -154,21 +214,25 @@ pub async fn run(
         let sent = Instant::now();
         let reply = session.step(observation).await?;
         let round_trip_ms = sent.elapsed().as_secs_f64() * 1e3;
+        let truth = plant.truth();
         let record = StepRecord {
             time: plant.time(),
-            truth: plant.truth(),
+            truth,
             goal_distance: error,
             reply,
             round_trip_ms,
+            lateral_error: path.map(|p| p.nearest([truth.object[0], truth.object[1]]).distance),
         };
         plant.step(record.reply.v, record.reply.omega);
         error = distance(plant.object_pose());
+        reached = done(plant.object_pose());
         progress(&record);
         steps.push(record);
         seq += 1;
     }
     Ok(LoopOutcome {
-        reached: error <= options.tolerance,
+        reached,
+        path: path.map(|p| p.points().to_vec()),
         final_error: error,
         sim_time: plant.time(),
         final_truth: plant.truth(),

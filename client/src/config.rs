@@ -185,6 +185,23 @@ pub fn goal(x: f64, y: f64) -> pb::Goal {
     pb::Goal { x, y, theta: 0.0 }
 }
 
+/// A path message through `points` (box positions, world frame) at
+/// `speed` m/s (`None`: the server's default), stopping at the end.
+pub fn path(points: &[[f64; 2]], speed: Option<f64>) -> pb::Path {
+    pb::Path {
+        points: points
+            .iter()
+            .map(|p| pb::Waypoint {
+                x: p[0],
+                y: p[1],
+                theta: None,
+            })
+            .collect(),
+        speed,
+        finish: pb::PathFinish::Stop as i32,
+    }
+}
+
 /// Builds the first message of a control stream, [`pb::SessionConfig`].
 #[derive(Debug, Clone, PartialEq)]
 pub struct SessionConfigBuilder {
@@ -209,6 +226,14 @@ impl SessionConfigBuilder {
 
     pub fn goal(mut self, goal: pb::Goal) -> Self {
         self.session.goal = Some(goal);
+        self.session.path = None;
+        self
+    }
+
+    /// A session that pushes the object along `path` instead of to a goal.
+    pub fn path(mut self, path: pb::Path) -> Self {
+        self.session.path = Some(path);
+        self.session.goal = None;
         self
     }
 

@@ -74,6 +74,17 @@ enum Command {
         server: Option<String>,
         #[command(flatten)]
         goal: Goal,
+        /// Follow a path instead of pushing to a goal: `s-curve` (two
+        /// opposite 1 m arcs, 3 m), `quarter-circle` (radius 1.5 m), both
+        /// from the box's start, or a JSON file
+        /// {"points": [[x, y], ...], "speed": m/s} in the world frame (the
+        /// box starts at its centre, the robot at the origin facing +x).
+        #[arg(long)]
+        path: Option<String>,
+        /// Desired box speed along the path, m/s [default: the path file's,
+        /// else the server's default].
+        #[arg(long, value_parser = positive_f64)]
+        path_speed: Option<f64>,
         /// Write an SVG picture of the push (trajectories, commands) here.
         #[arg(long, default_value = "freepush-demo.svg")]
         svg: PathBuf,
@@ -284,11 +295,46 @@ fn print_text(text: &str) -> Result<(), Failure> {
     }
 }
 
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct PathFile {
+    points: Vec<[f64; 2]>,
+    speed: Option<f64>,
+}
+
+/// The path of `demo --path`: a named shape from the box's start pose, or
+/// a JSON file.
+fn demo_path(
+    arg: &str,
+    speed: Option<f64>,
+    start: [f64; 3],
+    config: &freepush_config::Config,
+) -> Result<freepush_config::BoxPath, Failure> {
+    use freepush_config::path::Shape;
+    let (points, file_speed) = match Shape::from_name(arg) {
+        Some(shape) => (shape.points(start), None),
+        None => {
+            let text = std::fs::read_to_string(arg).map_err(|e| {
+                Failure::Usage(format!(
+                    "--path: `{arg}` is neither s-curve, quarter-circle nor a readable file: {e}"
+                ))
+            })?;
+            let f: PathFile = serde_json::from_str(&text)
+                .map_err(|e| Failure::Usage(format!("--path {arg}: {e}")))?;
+            (f.points, f.speed)
+        }
+    };
+    let message = config::path(&points, speed.or(file_speed));
+    freepush_config::convert::path(&message, config)
+        .map_err(|e| Failure::Usage(format!("--path {arg}: {e}")))
+}
+
 #[allow(clippy::too_many_arguments)]
 async fn demo(
     address: String,
     local: bool,
     goal_args: Goal,
+    path_arg: Option<(String, Option<f64>)>,
     svg: Option<PathBuf>,
     time_limit: f64,
     tolerance: Option<f64>,
@@ -312,8 +358,18 @@ async fn demo(
         goal_args.goal_distance,
         goal_args.goal_bearing_deg,
     );
-    let goal = config::goal(g[0], g[1]);
     let start = plant.object_pose();
+    let path = path_arg
+        .as_ref()
+        .map(|(arg, speed)| demo_path(arg, *speed, start, &c))
+        .transpose()?;
+    let goal = match &path {
+        Some(p) => {
+            let end = p.end_goal();
+            config::goal(end[0], end[1])
+        }
+        None => config::goal(g[0], g[1]),
+    };
     println!(
         "demo on the {} plant{}: push the {} x {} m box from ({:.3}, {:.3}) to ({:.3}, {:.3}): {} m at {}°; \
          server {}{}",
@@ -337,6 +393,16 @@ async fn demo(
     let mut builder = SessionConfigBuilder::new(goal.x, goal.y)
         .config(config.clone())
         .session_name("freepush demo");
+    if let Some(p) = &path {
+        println!(
+            "following the path `{}`: {} waypoints, {:.2} m at {:.2} m/s",
+            path_arg.as_ref().map_or("", |(a, _)| a.as_str()),
+            p.points().len(),
+            p.length(),
+            p.speed()
+        );
+        builder = builder.path(freepush_config::convert::path_to_proto(p));
+    }
     if let Some(t) = tolerance {
         builder = builder.goal_tolerance(t);
     }
@@ -346,35 +412,44 @@ async fn demo(
     let mut session = client.session(session_config).await?;
     let every = ((1.0 / dt).round() as usize).max(1);
     let mut k = 0usize;
-    let outcome = closed_loop::run(
-        &mut session,
-        plant.as_mut(),
-        goal,
-        LoopOptions {
-            time_limit,
-            tolerance,
-            realtime,
-            ..Default::default()
-        },
-        |s| {
-            if !quiet && k.is_multiple_of(every) {
-                println!(
-                    "t = {:5.1} s  object ({:6.3}, {:6.3})  to goal {:.3} m  v {:.3} m/s  ω {:+.3} rad/s  {:<16}  solve {:6.1} ms  rtt {:6.1} ms",
-                    s.time,
-                    s.truth.object[0],
-                    s.truth.object[1],
-                    s.goal_distance,
-                    s.reply.v,
-                    s.reply.omega,
-                    s.status(),
-                    s.solve_ms(),
-                    s.round_trip_ms
-                );
-            }
-            k += 1;
-        },
-    )
-    .await?;
+    let options = LoopOptions {
+        time_limit,
+        tolerance,
+        realtime,
+        ..Default::default()
+    };
+    let report = |s: &closed_loop::StepRecord| {
+        if !quiet && k.is_multiple_of(every) {
+            let lateral = s
+                .lateral_error
+                .map(|e| {
+                    format!(
+                        "  path {:.2}/{:.2} m, lateral {:.3} m",
+                        s.reply.path_progress,
+                        s.reply.path_progress + s.reply.path_remaining,
+                        e
+                    )
+                })
+                .unwrap_or_default();
+            println!(
+                "t = {:5.1} s  object ({:6.3}, {:6.3})  to goal {:.3} m  v {:.3} m/s  ω {:+.3} rad/s  {:<16}  solve {:6.1} ms  rtt {:6.1} ms{lateral}",
+                s.time,
+                s.truth.object[0],
+                s.truth.object[1],
+                s.goal_distance,
+                s.reply.v,
+                s.reply.omega,
+                s.status(),
+                s.solve_ms(),
+                s.round_trip_ms
+            );
+        }
+        k += 1;
+    };
+    let outcome = match &path {
+        Some(p) => closed_loop::run_path(&mut session, plant.as_mut(), p, options, report).await?,
+        None => closed_loop::run(&mut session, plant.as_mut(), goal, options, report).await?,
+    };
     let _ = session.finish().await;
     println!(
         "{}: final error {:.3} m after {:.1} s simulated ({} steps, {:.2} s wall)",
@@ -398,11 +473,22 @@ async fn demo(
         outcome.dropped(),
         outcome.reconnects
     );
-    if let Some(path) = svg {
+    let lateral = outcome.lateral_error();
+    if let Some((rmse, max)) = lateral {
+        println!("lateral error to the path: RMSE {rmse:.3} m, max {max:.3} m");
+    }
+    if let Some(svg_path) = svg {
+        let what = match (&path_arg, lateral) {
+            (Some((arg, _)), Some((rmse, max))) => {
+                format!("path {arg} (lateral RMSE {rmse:.3} m, max {max:.3} m)")
+            }
+            _ => format!(
+                "{} m at {}°",
+                goal_args.goal_distance, goal_args.goal_bearing_deg
+            ),
+        };
         let title = format!(
-            "freepush demo: {} m at {}°, {} in {:.1} s (error {:.3} m)",
-            goal_args.goal_distance,
-            goal_args.goal_bearing_deg,
+            "freepush demo: {what}, {} in {:.1} s (error {:.3} m)",
             if outcome.reached {
                 "reached"
             } else {
@@ -412,9 +498,9 @@ async fn demo(
             outcome.final_error
         );
         let text = freepush_client::svg::render(&outcome, &model, tolerance, &title);
-        std::fs::write(&path, text)
-            .map_err(|e| Failure::Runtime(format!("writing {}: {e}", path.display())))?;
-        println!("wrote {}", path.display());
+        std::fs::write(&svg_path, text)
+            .map_err(|e| Failure::Runtime(format!("writing {}: {e}", svg_path.display())))?;
+        println!("wrote {}", svg_path.display());
     }
     Ok(outcome.reached)
 }
@@ -463,6 +549,8 @@ async fn run(command: Command, local: Option<String>) -> Result<bool, Failure> {
         Command::Demo {
             server,
             goal,
+            path,
+            path_speed,
             svg,
             no_svg,
             time_limit,
@@ -488,6 +576,7 @@ async fn run(command: Command, local: Option<String>) -> Result<bool, Failure> {
                 address,
                 is_local,
                 goal,
+                path.map(|p| (p, path_speed)),
                 svg,
                 time_limit,
                 tolerance,

@@ -146,7 +146,15 @@ impl Session {
     /// Changes the goal of the running session (kept for reconnects).
     pub async fn set_goal(&mut self, goal: pb::Goal) -> Result<()> {
         self.config.goal = Some(goal);
+        self.config.path = None;
         self.push(Msg::Goal(goal)).await
+    }
+
+    /// Changes the running session to follow `path` (kept for reconnects).
+    pub async fn set_path(&mut self, path: pb::Path) -> Result<()> {
+        self.config.path = Some(path.clone());
+        self.config.goal = None;
+        self.push(Msg::Path(path)).await
     }
 
     async fn push(&mut self, msg: Msg) -> Result<()> {
@@ -290,6 +298,10 @@ impl SessionSender {
 
     pub async fn set_goal(&self, goal: pb::Goal) -> Result<()> {
         self.push(Msg::Goal(goal)).await
+    }
+
+    pub async fn set_path(&self, path: pb::Path) -> Result<()> {
+        self.push(Msg::Path(path)).await
     }
 
     /// Half-closes the stream: the server answers what it has and ends it.

@@ -68,6 +68,9 @@ pub fn render(outcome: &LoopOutcome, model: &Model, tolerance: f64, title: &str)
         y0 = y0.min(y - pad);
         y1 = y1.max(y + pad);
     };
+    for p in outcome.path.iter().flatten() {
+        grow(p[0], p[1], 0.0);
+    }
     for (_, o) in &states {
         grow(o.robot[0], o.robot[1], r);
         for c in box_corners(model, o.object) {
@@ -217,6 +220,18 @@ pub fn render(outcome: &LoopOutcome, model: &Model, tolerance: f64, title: &str)
         );
     }
 
+    // The reference path, under the trajectories.
+    if let Some(path) = &outcome.path {
+        let points: Vec<String> = path
+            .iter()
+            .map(|p| format!("{:.1},{:.1}", px(p[0]), py(p[1])))
+            .collect();
+        let _ = writeln!(
+            s,
+            r##"<polyline points="{}" fill="none" stroke="#2a9d4a" stroke-width="2" stroke-dasharray="6 4"/>"##,
+            points.join(" ")
+        );
+    }
     // Trajectories.
     let robot_path: Vec<String> = states
         .iter()
@@ -280,6 +295,17 @@ pub fn render(outcome: &LoopOutcome, model: &Model, tolerance: f64, title: &str)
         ly + 20.0,
         every as f64 * dt
     );
+    if outcome.path.is_some() {
+        let _ = writeln!(
+            s,
+            r##"<g font-size="11"><line x1="{lx:.1}" y1="{:.1}" x2="{:.1}" y2="{:.1}" stroke="#2a9d4a" stroke-width="2" stroke-dasharray="6 4"/><text x="{:.1}" y="{:.1}">reference path</text></g>"##,
+            ly + 28.0,
+            lx + 24.0,
+            ly + 28.0,
+            lx + 30.0,
+            ly + 32.0
+        );
+    }
 
     // v and ω over time.
     let t_end = outcome.sim_time.max(dt);
@@ -413,6 +439,7 @@ mod tests {
                 goal_distance: 1.0,
                 reply,
                 round_trip_ms: 1.0,
+                lateral_error: None,
             });
             plant.step(0.2, 0.1);
         }
@@ -426,6 +453,7 @@ mod tests {
                 y: 0.5,
                 theta: 0.0,
             },
+            path: None,
             steps,
             reconnects: 0,
             wall_time: 0.1,
@@ -438,6 +466,21 @@ mod tests {
         assert_eq!(svg.matches("<polygon").count(), 4);
         assert!(svg.contains("x [m]") && svg.contains("goal") && svg.contains("v [m/s]"));
         assert!(!svg.contains("NaN"));
+        assert!(
+            !svg.contains("stroke-dasharray"),
+            "no reference path without one"
+        );
+        let with_path = LoopOutcome {
+            path: Some(vec![[0.46, 0.0], [1.0, 0.2], [1.5, 0.5]]),
+            ..outcome
+        };
+        let svg = render(&with_path, &model, 0.05, "path");
+        assert_eq!(
+            svg.matches("stroke-dasharray").count(),
+            2,
+            "the path and its legend"
+        );
+        assert!(svg.contains("reference path"));
     }
 
     #[test]

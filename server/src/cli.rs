@@ -220,6 +220,11 @@ pub struct ScenarioReport {
     /// Longest observation-to-command time of any step, ms (what the
     /// service reports as `server_time_us`, less transport).
     pub max_server_time_ms: f64,
+    /// Path scenarios: RMSE of the true box's lateral error to the path
+    /// over the run, m (null for pose goals).
+    pub lateral_rmse_m: Option<f64>,
+    /// Path scenarios: its maximum, m.
+    pub lateral_max_m: Option<f64>,
 }
 
 #[derive(Serialize)]
@@ -243,7 +248,10 @@ pub fn report_of(out: &RunOutcome, row: &Row, distance: f64, v_max: f64) -> Scen
         warm.record(s.output.solve_time);
         iters.record(u64::from(s.output.iterations));
     }
+    let lateral = out.lateral_error();
     ScenarioReport {
+        lateral_rmse_m: lateral.map(|l| l.0),
+        lateral_max_m: lateral.map(|l| l.1),
         name: out.name.clone(),
         plant: row.plant.as_str().into(),
         rows: row.rows().into(),
@@ -300,7 +308,9 @@ pub fn load_config(path: Option<&std::path::Path>) -> Result<Config, CliError> {
 }
 
 fn select_scenarios(config: &Config, names: &[String]) -> Result<Vec<Scenario>, CliError> {
-    let all = Scenario::reference(&config.model());
+    let model = config.model();
+    let mut all = Scenario::reference(&model);
+    all.extend(Scenario::paths(&model));
     if names.is_empty() {
         return Ok(all);
     }
@@ -423,7 +433,7 @@ pub fn bench(config: Config, rows: &[Row], names: &[String], json: bool) -> Resu
         report.horizon, report.hessian
     );
     println!(
-        "{:28} {:>7} {:>9} {:>7} {:>8} {:>7} {:>6} {:>6} {:>6} {:>6} {:>6} {:>6} {:>5} {:>5} {:>7}",
+        "{:28} {:>7} {:>9} {:>7} {:>8} {:>7} {:>6} {:>6} {:>6} {:>6} {:>6} {:>6} {:>5} {:>5} {:>7} {:>7} {:>7}",
         "scenario",
         "plant",
         "rows",
@@ -438,11 +448,14 @@ pub fn bench(config: Config, rows: &[Row], names: &[String], json: bool) -> Resu
         "it_p50",
         "it_mx",
         "miss",
-        "srv_max"
+        "srv_max",
+        "lat_rms",
+        "lat_max"
     );
     for r in &report.scenarios {
+        let metres = |m: Option<f64>| m.map_or("-".to_string(), |m| format!("{m:.3}"));
         println!(
-            "{:28} {:>7} {:>9} {:>7} {:>8.3} {:>7.1} {:>6.2} {:>6} {:>6.2} {:>6.2} {:>6.2} {:>6} {:>5} {:>5} {:>7.1}",
+            "{:28} {:>7} {:>9} {:>7} {:>8.3} {:>7.1} {:>6.2} {:>6} {:>6.2} {:>6.2} {:>6.2} {:>6} {:>5} {:>5} {:>7.1} {:>7} {:>7}",
             r.name,
             r.plant,
             r.rows,
@@ -457,7 +470,9 @@ pub fn bench(config: Config, rows: &[Row], names: &[String], json: bool) -> Resu
             r.iterations.p50,
             r.iterations.max,
             r.deadline_misses,
-            r.max_server_time_ms
+            r.max_server_time_ms,
+            metres(r.lateral_rmse_m),
+            metres(r.lateral_max_m)
         );
     }
     println!(
@@ -492,7 +507,7 @@ pub fn demo(config: Config, row: &Row, scenario: &str) -> Result<bool, CliError>
         let k = (r.time / config.mpc.dt).round() as usize;
         if k.is_multiple_of(steps_per_report) {
             println!(
-                "t = {:5.1} s  object ({:6.3}, {:6.3})  to goal {:.3} m  v {:.3} m/s  ω {:+.3} rad/s  f_n {:5.2} N  {} in {:.1} ms{}",
+                "t = {:5.1} s  object ({:6.3}, {:6.3})  to goal {:.3} m  v {:.3} m/s  ω {:+.3} rad/s  f_n {:5.2} N  {} in {:.1} ms{}{}",
                 r.time,
                 r.object[0],
                 r.object[1],
@@ -502,7 +517,10 @@ pub fn demo(config: Config, row: &Row, scenario: &str) -> Result<bool, CliError>
                 r.push_force(),
                 r.output.status,
                 ms(r.output.solve_time),
-                if r.output.stalled { "  stalled" } else { "" }
+                if r.output.stalled { "  stalled" } else { "" },
+                r.lateral_error
+                    .map(|e| format!("  lateral {e:.3} m"))
+                    .unwrap_or_default()
             );
         }
     })
@@ -525,6 +543,9 @@ pub fn demo(config: Config, row: &Row, scenario: &str) -> Result<bool, CliError>
         report.solve_ms.max,
         report.deadline_misses
     );
+    if let (Some(rmse), Some(max)) = (report.lateral_rmse_m, report.lateral_max_m) {
+        println!("lateral error to the path: RMSE {rmse:.3} m, max {max:.3} m");
+    }
     Ok(out.reached)
 }
 

@@ -4,9 +4,27 @@
 //! interval for the warm start, restarts from several guesses when the
 //! robot is parked short of the goal, and falls back to the previous plan
 //! when a solve fails.
+//!
+//! Path goals ([`Controller::set_path`], [`Controller::step_path`]) solve
+//! the tracking problem ([`PushProblem::tracking`]): the box's progress is
+//! its nearest point on the path ahead of the progress so far, and the
+//! reference of interval k is the point `k δt · speed` further along, never
+//! behind the box, so a box that lags is pulled on rather than towards a
+//! point it has passed, and the stage cost on every interval keeps it from
+//! cutting corners; the error along the path weighs less than the error
+//! across it, so a box that lags is pulled back onto the path, not along a
+//! chord. Past the end of a path that stops there the references run on in
+//! its last direction, so the box passes through the end (where the
+//! session stops) rather than stalling beside it (measured on the physics
+//! plant, BENCHMARKS.md); a path that holds its end puts them on the end
+//! with zero weight, so once the horizon reaches past it the problem is the
+//! pose goal's terminal cost on the last waypoint.
 
 use std::time::{Duration, Instant};
 
+use std::sync::Arc;
+
+use freepush_config::{BoxPath, PathFinish, PathStatus, PathTracker};
 use freepush_ipopt::{
     HessianMode, OptionValue, Options, Solution, SolveReport, Solver, Start, Status,
 };
@@ -14,7 +32,7 @@ use freepush_model::state::{ix, STATE_NAMES};
 use freepush_model::{Control, State, NU, NX};
 
 use crate::config::{Config, HessianStrategy};
-use crate::ocp::{u_index, x_index, PushProblem, BLOCK};
+use crate::ocp::{u_index, x_index, PushProblem, Reference, BLOCK};
 
 /// The robot has "stopped short" when its plan moves the object less than
 /// this over the whole horizon while the object is farther than
@@ -152,6 +170,8 @@ pub struct StepOutput {
     /// The plan the command came from (empty when stopping).
     pub plan: Plan,
     pub adjustments: Vec<Adjustment>,
+    /// Path steps: where the planned-from box is on the path.
+    pub path: Option<PathStatus>,
 }
 
 /// The last accepted plan, replayed when a solve fails.
@@ -179,6 +199,8 @@ pub struct Controller {
     /// The goal of the last step.
     goal: Option<[f64; 3]>,
     progress: Progress,
+    /// The path of [`Controller::step_path`] and the box's progress on it.
+    path: Option<(Arc<BoxPath>, PathTracker)>,
 }
 
 /// Errors that make a controller unusable (not solver outcomes, which are
@@ -231,7 +253,39 @@ impl Controller {
             skipped: 0,
             goal: None,
             progress: Progress::default(),
+            path: None,
         })
+    }
+
+    /// Sets the path that [`Controller::step_path`] follows (progress
+    /// starts again); `None` forgets it. The next step starts cold.
+    pub fn set_path(&mut self, path: Option<Arc<BoxPath>>) {
+        self.reset();
+        self.path = path.map(|p| (p, PathTracker::new()));
+    }
+
+    pub fn path(&self) -> Option<&Arc<BoxPath>> {
+        self.path.as_ref().map(|(p, _)| p)
+    }
+
+    /// Makes the solver's problem the pose-goal one or the tracking one
+    /// (a new Ipopt instance, and a cold start, when it changes).
+    fn use_problem(&mut self, tracking: bool) -> Result<(), ControllerError> {
+        if self.solver.problem().is_tracking() != tracking {
+            let problem = if tracking {
+                PushProblem::tracking(&self.config)
+            } else {
+                PushProblem::new(&self.config)
+            };
+            self.solver = Solver::new(problem, &ipopt_options(&self.config))?;
+            self.warm_source = None;
+            self.fallback = None;
+            self.restart_cooldown = 0;
+            self.skipped = 0;
+            self.goal = None;
+            self.progress.reset();
+        }
+        Ok(())
     }
 
     pub fn config(&self) -> &Config {
@@ -253,6 +307,9 @@ impl Controller {
         self.skipped = 0;
         self.goal = None;
         self.progress.reset();
+        if let Some((_, tracker)) = &mut self.path {
+            *tracker = PathTracker::new();
+        }
     }
 
     /// Clamps the measured state into the OCP's bounds.
@@ -278,6 +335,87 @@ impl Controller {
     /// One control step: plan from `state` towards the object goal
     /// `[x, y, θ]` and return the command to send now.
     pub fn step(&mut self, state: &State, goal: [f64; 3]) -> Result<StepOutput, ControllerError> {
+        self.use_problem(false)?;
+        let object = self.solver.problem().model().object_pose(state);
+        let distance = (goal[0] - object[0]).hypot(goal[1] - object[1]);
+        self.solve_step(state, goal, distance, true)
+    }
+
+    /// One control step along the path of [`Controller::set_path`] (an
+    /// error without one).
+    pub fn step_path(&mut self, state: &State) -> Result<StepOutput, ControllerError> {
+        self.use_problem(true)?;
+        let Some((path, tracker)) = &mut self.path else {
+            return Err(ControllerError::Config(freepush_model::ParamError::new(
+                "path",
+                "a path step needs a path",
+            )));
+        };
+        let path = path.clone();
+        let object = self.solver.problem().model().object_pose(state);
+        let status = tracker.observe(&path, [object[0], object[1]]);
+        let (n, dt) = (self.config.mpc.horizon, self.config.mpc.dt);
+        let weight = self.config.mpc.path_weight;
+        let lag_weight = weight * self.config.mpc.path_lag_fraction;
+        let run_through = path.finish() == PathFinish::Stop;
+        let end = path.end_goal();
+        let length = path.length();
+        // The reference at arc length s: on the path, or past its end.
+        let reference = |s: f64| -> Reference {
+            if s <= length {
+                Reference {
+                    point: path.point_at(s),
+                    heading: path.heading_at(s),
+                    lateral_weight: weight,
+                    lag_weight,
+                }
+            } else if run_through {
+                let (sin, cos) = end[2].sin_cos();
+                Reference {
+                    point: [end[0] + (s - length) * cos, end[1] + (s - length) * sin],
+                    heading: end[2],
+                    lateral_weight: weight,
+                    lag_weight,
+                }
+            } else {
+                Reference {
+                    point: [end[0], end[1]],
+                    heading: end[2],
+                    lateral_weight: 0.0,
+                    lag_weight: 0.0,
+                }
+            }
+        };
+        let refs: Vec<Reference> = (1..=n)
+            .map(|k| reference(status.progress + path.speed() * dt * k as f64))
+            .collect();
+        let s_end = status.progress + path.speed() * dt * n as f64;
+        let goal = if s_end <= length || run_through {
+            let r = reference(s_end);
+            [r.point[0], r.point[1], r.heading]
+        } else {
+            end
+        };
+        self.solver.problem_mut().set_references(&refs);
+        // Stalling is judged on what is left of the path, not on the
+        // distance to a reference that moves with the box.
+        let left = status.remaining + status.lateral_error;
+        let mut out = self.solve_step(state, goal, left, false)?;
+        out.path = Some(status);
+        Ok(out)
+    }
+
+    /// The step of a pose goal or a path: `stall_distance` is what the
+    /// box's progress is judged on; `reset_on_goal_change` restarts cold
+    /// when the goal moves (the pose goal's rule; a path's reference moves
+    /// on every step).
+    fn solve_step(
+        &mut self,
+        state: &State,
+        goal: [f64; 3],
+        stall_distance: f64,
+        reset_on_goal_change: bool,
+    ) -> Result<StepOutput, ControllerError> {
         let started = Instant::now();
         // The solver stops at the deadline only at its next iteration, and
         // the plan and the reply come after it: keep a margin of the budget
@@ -287,16 +425,13 @@ impl Controller {
         let deadline = started + Duration::from_secs_f64((budget_ms - margin_ms) / 1e3);
         let (x0, adjustments) = self.adjust(state);
         if let Some(g) = self.goal.replace(goal) {
-            if (g[0] - goal[0]).hypot(g[1] - goal[1]) > GOAL_CHANGE {
+            if reset_on_goal_change && (g[0] - goal[0]).hypot(g[1] - goal[1]) > GOAL_CHANGE {
                 self.warm_source = None;
                 self.skipped = 0;
                 self.progress.reset();
             }
         }
-        let object = self.solver.problem().model().object_pose(state);
-        let stalled = self
-            .progress
-            .observe((goal[0] - object[0]).hypot(goal[1] - object[1]));
+        let stalled = self.progress.observe(stall_distance);
         {
             let p = self.solver.problem_mut();
             p.set_initial_state(x0);
@@ -366,6 +501,7 @@ impl Controller {
             cost: f64::NAN,
             plan: Plan::default(),
             adjustments,
+            path: None,
         };
         if let Some((report, solution)) = attempts.best {
             let plan = self.plan_of(&solution.x);
@@ -407,6 +543,7 @@ impl Controller {
             cost: f64::NAN,
             plan: Plan::default(),
             adjustments,
+            path: None,
         };
         if self.warm_source.is_some() {
             self.skipped += 1;

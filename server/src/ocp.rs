@@ -8,6 +8,14 @@
 //! shooting gaps `xᵏ⁺¹ - F(xᵏ, uᵏ) = 0` (9 per interval), then, if enabled,
 //! `f_n(xᵏ, uᵏ) ≥ f_min` (one per interval).
 //!
+//! A *tracking* problem ([`PushProblem::tracking`], for path goals) adds a
+//! stage cost on the object position at every interval, set before each
+//! solve ([`Reference`]): the error to the reference point split along
+//! the path's direction there, `w_nᵏ e_n² + w_tᵏ e_t²` (lateral and lag
+//! error, as in contouring control); its terminal cost is the
+//! pose goal's, on the goal set for it. The pose-goal problem is unchanged
+//! by it (its own structure, its own cost).
+//!
 //! This module knows the model and Ipopt's problem interface, nothing of
 //! how commands reach a robot.
 
@@ -20,6 +28,16 @@ use freepush_model::{Control, Model, State, NU, NX};
 use num_dual::Dual2SVec64;
 
 use crate::config::{Config, HessianStrategy};
+
+/// The tracking problem's reference for one state: a point, the path's
+/// direction there, and the weights of the error across and along it.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct Reference {
+    pub point: [f64; 2],
+    pub heading: f64,
+    pub lateral_weight: f64,
+    pub lag_weight: f64,
+}
 
 /// Numbers per interval in the decision vector.
 pub const BLOCK: usize = NU + NX;
@@ -48,6 +66,10 @@ pub struct PushProblem {
     stage_weight: f64,
     min_push_force: Option<f64>,
     exact_hessian: bool,
+    /// Whether this is a tracking problem (stage references at every interval).
+    tracking: bool,
+    /// Tracking only: reference position and weight of `xᵏ`, k = 1..=N (index k-1).
+    refs: Vec<Reference>,
     lower: Vec<f64>,
     upper: Vec<f64>,
     x0: State,
@@ -75,7 +97,18 @@ fn reduced_var(k: usize, a: usize) -> Option<usize> {
 }
 
 impl PushProblem {
+    /// The pose-goal problem.
     pub fn new(config: &Config) -> Self {
+        Self::build(config, false)
+    }
+
+    /// The tracking problem (path goals): references all at the start
+    /// with zero weight until [`PushProblem::set_references`].
+    pub fn tracking(config: &Config) -> Self {
+        Self::build(config, true)
+    }
+
+    fn build(config: &Config, tracking: bool) -> Self {
         let mpc = &config.mpc;
         let n = mpc.horizon;
         let mut lower = vec![-INF; BLOCK * n];
@@ -101,6 +134,8 @@ impl PushProblem {
             stage_weight: mpc.stage_position_weight,
             min_push_force: mpc.min_push_force,
             exact_hessian: mpc.hessian == HessianStrategy::Exact,
+            tracking,
+            refs: vec![Reference::default(); n],
             lower,
             upper,
             x0: [0.0; NX],
@@ -150,6 +185,17 @@ impl PushProblem {
         self.goal
     }
 
+    pub fn is_tracking(&self) -> bool {
+        self.tracking
+    }
+
+    /// Tracking problems: the reference position and weight of each state
+    /// `xᵏ`, k = 1..=N (one entry each).
+    pub fn set_references(&mut self, refs: &[Reference]) {
+        debug_assert!(self.tracking);
+        self.refs.copy_from_slice(refs);
+    }
+
     /// Variable bounds (constant for a given configuration).
     pub fn bounds(&self) -> (&[f64], &[f64]) {
         (&self.lower, &self.upper)
@@ -197,8 +243,13 @@ impl PushProblem {
         [w[u_index(k)], w[u_index(k) + 1]]
     }
 
-    /// Objective terms of the object pose: terminal and stage costs.
-    fn pose_cost<T: freepush_model::Scalar>(&self, p: [T; 3], terminal: bool) -> T {
+    /// Objective terms of the object pose at state `xᵏ`: terminal and
+    /// stage costs.
+    fn pose_cost<T: freepush_model::Scalar>(&self, p: [T; 3], k: usize) -> T {
+        let terminal = k == self.horizon;
+        if self.tracking {
+            return self.tracking_cost(p, k);
+        }
         let g = self.goal;
         let dx = p[0] - g[0];
         let dy = p[1] - g[1];
@@ -212,14 +263,36 @@ impl PushProblem {
         c
     }
 
-    fn pose_cost_derivatives(&self, x: &State, terminal: bool) -> (f64, [f64; 5], [[f64; 5]; 5]) {
+    /// The tracking problem's cost at `xᵏ`: the reference term, and at
+    /// k = N the pose goal's terminal terms.
+    fn tracking_cost<T: freepush_model::Scalar>(&self, p: [T; 3], k: usize) -> T {
+        let r = &self.refs[k - 1];
+        let dx = p[0] - r.point[0];
+        let dy = p[1] - r.point[1];
+        let (sin, cos) = r.heading.sin_cos();
+        let lag = dx * cos + dy * sin;
+        let lateral = dy * cos - dx * sin;
+        let mut c = lateral * lateral * r.lateral_weight + lag * lag * r.lag_weight;
+        if k == self.horizon {
+            let g = self.goal;
+            let gx = p[0] - g[0];
+            let gy = p[1] - g[1];
+            c += gx * gx * self.q[0] + gy * gy * self.q[1];
+            if self.q[2] != 0.0 {
+                c += ((p[2] - g[2]).cos() * -1.0 + 1.0) * (2.0 * self.q[2]);
+            }
+        }
+        c
+    }
+
+    fn pose_cost_derivatives(&self, x: &State, k: usize) -> (f64, [f64; 5], [[f64; 5]; 5]) {
         pose_function_derivatives(&self.model, x, |p: [Dual2SVec64<5>; 3]| {
-            self.pose_cost(p, terminal)
+            self.pose_cost(p, k)
         })
     }
 
     fn has_pose_cost(&self, k: usize) -> bool {
-        k == self.horizon || self.stage_weight > 0.0
+        k == self.horizon || self.stage_weight > 0.0 || self.tracking
     }
 
     fn build_hessian_structure(&mut self) {
@@ -342,7 +415,7 @@ impl Problem for PushProblem {
             f += self.r[0] * u[0] * u[0] + self.r[1] * u[1] * u[1];
             if self.has_pose_cost(k + 1) {
                 let pose = self.model.object_pose(&self.state(w, k + 1));
-                f += self.pose_cost(pose, k + 1 == self.horizon);
+                f += self.pose_cost(pose, k + 1);
             }
         }
         f.is_finite().then_some(f)
@@ -356,8 +429,7 @@ impl Problem for PushProblem {
             grad[u + 1] = 2.0 * self.r[1] * w[u + 1];
             if self.has_pose_cost(k + 1) {
                 let x = self.state(w, k + 1);
-                let terminal = k + 1 == self.horizon;
-                let g = pose_function_gradient(&self.model, &x, |p| self.pose_cost(p, terminal));
+                let g = pose_function_gradient(&self.model, &x, |p| self.pose_cost(p, k + 1));
                 for (a, &i) in POSE_INPUTS.iter().enumerate() {
                     grad[x_index(k + 1) + i] += g[a];
                 }
@@ -479,7 +551,7 @@ impl Problem for PushProblem {
             if !self.has_pose_cost(k) {
                 continue;
             }
-            let (_, _, h) = self.pose_cost_derivatives(&self.state(w, k), k == n);
+            let (_, _, h) = self.pose_cost_derivatives(&self.state(w, k), k);
             let table = &self.hess_pose[k - 1];
             for a in 0..5 {
                 for b in 0..=a {
@@ -498,16 +570,32 @@ mod tests {
 
     use super::*;
 
-    fn problem() -> PushProblem {
+    /// The pose-goal problem, or the tracking one with references set.
+    fn problem_of(tracking: bool) -> PushProblem {
         let mut config = Config::default();
         config.mpc.horizon = 4;
         config.mpc.substeps = 2;
         config.mpc.stage_position_weight = 0.3;
         config.mpc.q = [1.0, 2.0, 0.5];
         config.mpc.min_push_force = Some(0.1);
-        let mut p = PushProblem::new(&config);
+        let mut p = if tracking {
+            PushProblem::tracking(&config)
+        } else {
+            PushProblem::new(&config)
+        };
         p.set_initial_state([0.1, -0.2, 0.3, 0.15, 0.1, 0.2, 0.05, 0.1, -0.05]);
         p.set_goal([1.5, 0.7, 0.4]);
+        if tracking {
+            let refs: Vec<Reference> = (1..=4)
+                .map(|k| Reference {
+                    point: [0.5 + 0.1 * k as f64, -0.05 * k as f64],
+                    heading: 0.4 * k as f64,
+                    lateral_weight: [0.7, 1.3, 0.0, 2.0][k - 1],
+                    lag_weight: 0.3 * k as f64,
+                })
+                .collect();
+            p.set_references(&refs);
+        }
         p
     }
 
@@ -537,7 +625,12 @@ mod tests {
 
     #[test]
     fn gradient_and_jacobian_match_finite_differences() {
-        let mut p = problem();
+        for tracking in [false, true] {
+            check_gradient_and_jacobian(problem_of(tracking));
+        }
+    }
+
+    fn check_gradient_and_jacobian(mut p: PushProblem) {
         let w = point(&p);
         let (n, m) = (p.num_variables(), p.num_constraints());
         let mut grad = vec![0.0; n];
@@ -577,7 +670,12 @@ mod tests {
 
     #[test]
     fn hessian_matches_finite_differences_of_the_lagrangian_gradient() {
-        let mut p = problem();
+        for tracking in [false, true] {
+            check_hessian(problem_of(tracking));
+        }
+    }
+
+    fn check_hessian(mut p: PushProblem) {
         p.exact_hessian = true;
         let w = point(&p);
         let (n, m) = (p.num_variables(), p.num_constraints());

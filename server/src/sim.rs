@@ -6,22 +6,32 @@
 //! object twist when the plant's sensing gives one); the state it plans
 //! from is estimated from them exactly as the gRPC service does
 //! ([`freepush_model::Model::estimate`]). Success is judged on the plant's
-//! true object pose.
+//! true object pose. A path scenario is reached when the true box is within
+//! the tolerance of the path's end (and has made its way along the path),
+//! and reports the true box's lateral error to the path at every step.
 
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 
+use freepush_config::path::{BoxPath, PathFinish, Shape};
+use freepush_config::PathTracker;
 use freepush_model::{ContactEstimate, Model, Observation, State};
 use freepush_plant::Plant;
 
 use crate::controller::{Controller, ControllerError, StepOutput};
 
-/// A closed-loop task: start state and object goal position.
+/// A closed-loop task: start state and object goal position, or a path
+/// for the object (whose last waypoint is then the goal).
 #[derive(Debug, Clone, PartialEq)]
 pub struct Scenario {
     pub name: String,
     pub start: State,
     pub goal: [f64; 3],
+    pub path: Option<Arc<BoxPath>>,
 }
+
+/// Desired box speed of the path scenarios, m/s.
+pub const PATH_SPEED: f64 = freepush_config::path::DEFAULT_PATH_SPEED;
 
 impl Scenario {
     /// A goal `distance` away from the object's start pose at `bearing_deg`
@@ -33,13 +43,51 @@ impl Scenario {
             name: name.to_string(),
             start,
             goal: freepush_plant::relative_goal(model, &start, distance, bearing_deg),
+            path: None,
         }
     }
 
-    /// Straight-line distance from the object's start to the goal, m.
+    /// A path scenario: robot at the origin facing +x, d = 0, φ = 0; the
+    /// path starts at the box and is given by `points` from its start pose.
+    pub fn along(
+        name: &str,
+        model: &Model,
+        points: impl FnOnce([f64; 3]) -> Vec<[f64; 2]>,
+    ) -> Self {
+        let start: State = [0.0; freepush_model::NX];
+        let path = BoxPath::new(
+            points(model.object_pose(&start)),
+            None,
+            PATH_SPEED,
+            PathFinish::Stop,
+        )
+        .expect("the reference shapes are valid paths");
+        Self {
+            name: name.to_string(),
+            start,
+            goal: path.end_goal(),
+            path: Some(Arc::new(path)),
+        }
+    }
+
+    /// Distance the object has to go, m: the path's length, or the
+    /// straight line from its start to the goal.
     pub fn distance(&self, model: &Model) -> f64 {
+        if let Some(path) = &self.path {
+            return path.length();
+        }
         let p = model.object_pose(&self.start);
         (p[0] - self.goal[0]).hypot(p[1] - self.goal[1])
+    }
+
+    /// The path scenarios (paper Fig. 10): `s_curve` (two opposite arcs of
+    /// radius 1 m, 3 m in all) and `quarter_circle` (radius 1.5 m), at
+    /// [`PATH_SPEED`].
+    pub fn paths(model: &Model) -> Vec<Scenario> {
+        vec![
+            Self::along("s_curve", model, |p| Shape::SCurve.points(p)),
+            Self::along("quarter_circle", model, |p| Shape::QuarterCircle.points(p)),
+        ]
     }
 
     /// The reference scenarios: the five of issue 2 and bearings ±45° and
@@ -93,6 +141,8 @@ pub struct StepRecord {
     pub output: StepOutput,
     /// Observation to command: estimation plus the controller's step.
     pub step_time: Duration,
+    /// Path scenarios: the true box's distance to the path, m.
+    pub lateral_error: Option<f64>,
 }
 
 impl StepRecord {
@@ -118,6 +168,22 @@ pub struct RunOutcome {
     pub steps: Vec<StepRecord>,
 }
 
+impl RunOutcome {
+    /// Path scenarios: RMSE and maximum of the true box's lateral error
+    /// over the steps of the run, m.
+    pub fn lateral_error(&self) -> Option<(f64, f64)> {
+        let errors: Vec<f64> = self.steps.iter().filter_map(|s| s.lateral_error).collect();
+        if errors.is_empty() {
+            return None;
+        }
+        let mean_square = errors.iter().map(|e| e * e).sum::<f64>() / errors.len() as f64;
+        Some((
+            mean_square.sqrt(),
+            errors.iter().copied().fold(0.0, f64::max),
+        ))
+    }
+}
+
 /// Runs `controller` against `plant` at the controller's sampling time
 /// until the object is within `limits.tolerance` of the goal or the time
 /// limit passes. `progress` sees every step and the error after it.
@@ -130,32 +196,51 @@ pub fn run(
 ) -> Result<RunOutcome, ControllerError> {
     let model = controller.config().model();
     controller.reset();
+    if scenario.path.is_some() || controller.path().is_some() {
+        controller.set_path(scenario.path.clone());
+    }
     let error_of = |p: [f64; 3]| (p[0] - scenario.goal[0]).hypot(p[1] - scenario.goal[1]);
+    // Path scenarios end at the path's end, judged on the true box.
+    let mut tracker = PathTracker::new();
+    let mut done = |p: [f64; 3]| match &scenario.path {
+        None => error_of(p) <= limits.tolerance,
+        Some(path) => tracker.observe(path, [p[0], p[1]]).at_end(limits.tolerance),
+    };
     let mut steps = Vec::new();
     let mut previous: Option<(Observation, ContactEstimate)> = None;
+    let mut reached = done(plant.object_pose());
     let mut error = error_of(plant.object_pose());
-    while error > limits.tolerance && plant.time() < limits.time_limit - 1e-9 {
+    while !reached && plant.time() < limits.time_limit - 1e-9 {
         let obs = plant.observe();
         let started = Instant::now();
         let estimate = model.estimate(&obs, previous.as_ref().map(|(o, e)| (o, e)));
-        let output = controller.step(&estimate.state, scenario.goal)?;
+        let output = match &scenario.path {
+            None => controller.step(&estimate.state, scenario.goal)?,
+            Some(_) => controller.step_path(&estimate.state)?,
+        };
         let step_time = started.elapsed();
+        let object = plant.object_pose();
         let record = StepRecord {
             time: plant.time(),
             state: estimate.state,
-            object: plant.object_pose(),
+            object,
             output,
             step_time,
+            lateral_error: scenario
+                .path
+                .as_ref()
+                .map(|p| p.nearest([object[0], object[1]]).distance),
         };
         plant.step(record.output.command.v, record.output.command.omega);
         previous = Some((obs, estimate));
         error = error_of(plant.object_pose());
+        reached = done(plant.object_pose());
         progress(&record, error);
         steps.push(record);
     }
     Ok(RunOutcome {
         name: scenario.name.clone(),
-        reached: error <= limits.tolerance,
+        reached,
         final_error: error,
         sim_time: plant.time(),
         final_object: plant.object_pose(),

@@ -155,6 +155,29 @@ def test_messages_and_dicts_and_tuples_build_the_same_goal() -> None:
     assert "freepush.v1.Goal" in str(e.value)
 
 
+def test_paths_from_lists_dicts_and_messages() -> None:
+    expected = pb.Path(points=[pb.Waypoint(x=0.5, y=0.0), pb.Waypoint(x=1.5, y=0.2)])
+    assert freepush.to_path([(0.5, 0.0), (1.5, 0.2)]) == expected
+    assert freepush.to_path(expected) == expected
+    full = freepush.to_path({"points": [(0.5, 0.0), (1.5, 0.2, 0.3)], "speed": 0.1, "finish": "hold"})
+    assert full.speed == 0.1 and full.finish == pb.PATH_FINISH_HOLD
+    assert full.points[1].HasField("theta") and not full.points[0].HasField("theta")
+    with pytest.raises(freepush.InputError) as e:
+        freepush.to_path({"points": [(0.5, 0.0)], "sped": 0.1})
+    assert refused(e) == "path.sped"
+
+
+def test_a_session_takes_a_goal_or_a_path_not_both() -> None:
+    s = freepush.session_config(None, path=[(0.5, 0.0), (1.5, 0.0)])
+    assert s.HasField("path") and not s.HasField("goal")
+    with pytest.raises(freepush.InputError) as e:
+        freepush.session_config(None, (1.0, 0.0), path=[(0.5, 0.0), (1.5, 0.0)])
+    assert refused(e) == "path"
+    with pytest.raises(freepush.InputError) as e:
+        freepush.session_config(None)
+    assert refused(e) == "goal"
+
+
 def test_states_need_nine_values() -> None:
     assert list(freepush.to_state(range(9)).values) == [float(i) for i in range(9)]
     with pytest.raises(freepush.InputError) as e:

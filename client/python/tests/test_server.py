@@ -166,6 +166,24 @@ def test_set_goal_changes_the_goal_of_the_running_session(client: freepush.Clien
         assert second.goal_distance == pytest.approx(math.hypot(1.0 - CONTACT_X, 0.5))
 
 
+def test_a_path_session_reports_progress_and_refuses_bad_paths(client: freepush.Client) -> None:
+    points = [(CONTACT_X, 0.0), (CONTACT_X + 1.0, 0.0), (CONTACT_X + 1.5, 0.5)]
+    with client.session(None, path=points, reply_timeout=30.0) as s:
+        first = s.step(start_observation(0))
+        assert first.path_progress == pytest.approx(0.0)
+        assert first.path_remaining == pytest.approx(1.0 + math.hypot(0.5, 0.5))
+        assert first.lateral_error == pytest.approx(0.0, abs=1e-12)
+        assert first.source == pb.COMMAND_SOURCE_PLAN and first.v >= 0.0
+        s.set_goal((1.5, 0.0))
+        second = s.step(start_observation(1, 0.1))
+        assert second.path_remaining == 0.0 and s.config.HasField("goal")
+    with client.session(None, path=[(0.5, 0.0), (0.5, 0.0)], reply_timeout=30.0) as s:
+        with pytest.raises(freepush.FreepushError) as e:
+            s.step(start_observation(0))
+        assert e.value.code == grpc.StatusCode.INVALID_ARGUMENT
+        assert e.value.fields == ["path.points[1]"]
+
+
 def test_stats_list_the_open_session_by_name(client: freepush.Client) -> None:
     with client.session(None, (1.5, 0.0), session_name="pytest-stats", reply_timeout=30.0) as s:
         s.step(start_observation(0))

@@ -7,6 +7,7 @@
 use freepush_model::{Control, FrictionModel, Observation, ParamError, State, NU, NX};
 use freepush_proto::v1 as pb;
 
+use crate::path::{BoxPath, PathFinish, DEFAULT_PATH_SPEED};
 use crate::{Config, HessianStrategy, MpcSettings, SessionSettings};
 
 /// Largest magnitude accepted for poses, states, goals and controls. Far
@@ -172,6 +173,12 @@ pub fn config_from_proto(
         set(&mut mpc.d_margin, "mpc.d_margin", m.d_margin)?;
         set(&mut mpc.deadline_ms, "mpc.deadline_ms", m.deadline_ms)?;
         set(&mut mpc.tol, "mpc.tol", m.tol)?;
+        set(&mut mpc.path_weight, "mpc.path_weight", m.path_weight)?;
+        set(
+            &mut mpc.path_lag_fraction,
+            "mpc.path_lag_fraction",
+            m.path_lag_fraction,
+        )?;
         mpc.min_push_force = opt_finite("mpc.min_push_force", m.min_push_force)?;
         if let Some(it) = m.max_iter {
             mpc.max_iter = it;
@@ -233,6 +240,8 @@ pub fn config_to_proto(c: &Config) -> pb::Config {
                 HessianStrategy::LimitedMemory => pb::Hessian::LimitedMemory,
             } as i32,
             tol: Some(m.tol),
+            path_weight: Some(m.path_weight),
+            path_lag_fraction: Some(m.path_lag_fraction),
         }),
     }
 }
@@ -309,11 +318,83 @@ fn pose(field: &str, p: &Option<pb::Pose2D>) -> Result<[f64; 3], ParamError> {
     ])
 }
 
+/// A checked path for `config`'s robot. Field names are relative to the
+/// `Path` message (`points[2].x`, `speed`).
+pub fn path_from_proto(p: &pb::Path, config: &Config) -> Result<BoxPath, ParamError> {
+    let n = p.points.len();
+    if n > crate::path::MAX_PATH_POINTS {
+        // Refused before any per-point work.
+        return Err(ParamError::new(
+            "points",
+            format!(
+                "must have between 2 and {} waypoints, got {n}",
+                crate::path::MAX_PATH_POINTS
+            ),
+        ));
+    }
+    let mut points = Vec::with_capacity(n);
+    for (i, w) in p.points.iter().enumerate() {
+        points.push([
+            bounded(&format!("points[{i}].x"), w.x)?,
+            bounded(&format!("points[{i}].y"), w.y)?,
+        ]);
+        if let Some(t) = w.theta {
+            bounded(&format!("points[{i}].theta"), t)?;
+        }
+    }
+    let speed = finite("speed", p.speed.unwrap_or(DEFAULT_PATH_SPEED))?;
+    let v_max = config.robot.v_max;
+    if !(speed > 0.0 && speed <= v_max) {
+        return Err(ParamError::new(
+            "speed",
+            format!("must be in (0, robot.v_max = {v_max}], got {speed}"),
+        ));
+    }
+    let finish = match pb::PathFinish::try_from(p.finish) {
+        Ok(pb::PathFinish::Unspecified | pb::PathFinish::Stop) => PathFinish::Stop,
+        Ok(pb::PathFinish::Hold) => PathFinish::Hold,
+        Err(_) => return Err(unknown_enum("finish", p.finish)),
+    };
+    let end_theta = p.points.last().and_then(|w| w.theta);
+    BoxPath::new(points, end_theta, speed, finish)
+}
+
+/// The canonical message of a checked path (how it reaches the workers).
+pub fn path_to_proto(p: &BoxPath) -> pb::Path {
+    let n = p.points().len();
+    pb::Path {
+        points: p
+            .points()
+            .iter()
+            .enumerate()
+            .map(|(i, q)| pb::Waypoint {
+                x: q[0],
+                y: q[1],
+                theta: if i + 1 == n { p.end_theta() } else { None },
+            })
+            .collect(),
+        speed: Some(p.speed()),
+        finish: match p.finish() {
+            PathFinish::Stop => pb::PathFinish::Stop,
+            PathFinish::Hold => pb::PathFinish::Hold,
+        } as i32,
+    }
+}
+
+/// Checks a mid-session path for the session's `config` (fields named
+/// `path.…`).
+pub fn path(p: &pb::Path, config: &Config) -> Result<BoxPath, ParamError> {
+    path_from_proto(p, config).map_err(|e| e.under("path"))
+}
+
 /// The opening message of a Control stream, checked.
 #[derive(Debug, Clone)]
 pub struct SessionSetup {
     pub config: Config,
+    /// The pose goal; with a path, its last waypoint.
     pub goal: Goal,
+    /// The path to follow to the goal, when one was given.
+    pub path: Option<std::sync::Arc<BoxPath>>,
     pub settings: SessionSettings,
     pub name: String,
 }
@@ -326,7 +407,19 @@ impl SessionSetup {
     pub fn from_proto(s: &pb::SessionConfig, defaults: &ProtoDefaults) -> Result<Self, ParamError> {
         let config =
             config_from_proto(s.config.as_ref(), defaults).map_err(|e| e.under("config"))?;
-        let goal = goal_field("goal", &s.goal)?;
+        let (goal, path) = match (&s.goal, &s.path) {
+            (Some(_), Some(_)) => {
+                return Err(ParamError::new(
+                    "path",
+                    "give either goal or path, not both",
+                ))
+            }
+            (None, Some(p)) => {
+                let p = path(p, &config)?;
+                (Goal(p.end_goal()), Some(std::sync::Arc::new(p)))
+            }
+            (g, None) => (goal_field("goal", g)?, None),
+        };
         let mut settings = SessionSettings {
             include_plan: s.include_plan,
             ..SessionSettings::default()
@@ -345,6 +438,7 @@ impl SessionSetup {
         Ok(Self {
             config,
             goal,
+            path,
             settings,
             name: s.session_name.chars().take(MAX_NAME_CHARS).collect(),
         })
@@ -634,6 +728,8 @@ mod tests {
                 max_iter: Some(50),
                 hessian: pb::Hessian::Exact as i32,
                 tol: Some(1e-5),
+                path_weight: Some(2.5),
+                path_lag_fraction: Some(0.25),
             }),
         };
         let got = config_from_proto(Some(&c), &ProtoDefaults::default()).unwrap();
@@ -666,6 +762,8 @@ mod tests {
         assert_eq!(m.min_push_force, Some(0.1));
         assert_eq!(m.max_iter, 50);
         assert_eq!(m.hessian, HessianStrategy::Exact);
+        assert_eq!(m.path_weight, 2.5);
+        assert_eq!(m.path_lag_fraction, 0.25);
     }
 
     #[test]
@@ -1175,5 +1273,116 @@ mod tests {
         for (r, field) in &cases {
             assert_eq!(SimulateInput::from_proto(r, &d).unwrap_err().field, *field);
         }
+    }
+
+    fn waypoints(points: &[(f64, f64)]) -> Vec<pb::Waypoint> {
+        points
+            .iter()
+            .map(|&(x, y)| pb::Waypoint { x, y, theta: None })
+            .collect()
+    }
+
+    fn path_session(p: pb::Path) -> pb::SessionConfig {
+        pb::SessionConfig {
+            path: Some(p),
+            ..Default::default()
+        }
+    }
+
+    #[test]
+    fn a_path_session_has_the_last_waypoint_as_its_goal() {
+        let mut points = waypoints(&[(0.5, 0.0), (1.5, 0.0), (1.5, 1.0)]);
+        points[2].theta = Some(0.3);
+        let s = SessionSetup::from_proto(
+            &path_session(pb::Path {
+                points,
+                speed: Some(0.2),
+                finish: pb::PathFinish::Hold as i32,
+            }),
+            &ProtoDefaults::default(),
+        )
+        .unwrap();
+        assert_eq!(s.goal, Goal([1.5, 1.0, 0.3]));
+        let p = s.path.unwrap();
+        assert_eq!((p.length(), p.speed()), (2.0, 0.2));
+        assert_eq!(p.finish(), PathFinish::Hold);
+        // The canonical message reads back as the same path.
+        assert_eq!(path_from_proto(&path_to_proto(&p), &s.config).unwrap(), *p);
+        let unset = SessionSetup::from_proto(
+            &path_session(pb::Path {
+                points: waypoints(&[(0.0, 0.0), (1.0, 0.0)]),
+                ..Default::default()
+            }),
+            &ProtoDefaults::default(),
+        )
+        .unwrap();
+        let p = unset.path.unwrap();
+        assert_eq!(
+            (p.speed(), p.finish()),
+            (DEFAULT_PATH_SPEED, PathFinish::Stop)
+        );
+    }
+
+    #[test]
+    fn bad_paths_name_their_field() {
+        let ok = || pb::Path {
+            points: waypoints(&[(0.0, 0.0), (1.0, 0.0), (1.0, 1.0)]),
+            speed: Some(0.2),
+            finish: 0,
+        };
+        let mut nan_point = ok();
+        nan_point.points[1].y = f64::NAN;
+        let mut bad_theta = ok();
+        bad_theta.points[2].theta = Some(f64::INFINITY);
+        let mut repeated = ok();
+        repeated.points[2] = repeated.points[1];
+        let too_many = pb::Path {
+            points: (0..=crate::path::MAX_PATH_POINTS)
+                .map(|i| pb::Waypoint {
+                    x: i as f64,
+                    y: 0.0,
+                    theta: None,
+                })
+                .collect(),
+            ..ok()
+        };
+        let cases = [
+            (nan_point, "path.points[1].y"),
+            (bad_theta, "path.points[2].theta"),
+            (repeated, "path.points[2]"),
+            (too_many, "path.points"),
+            (
+                pb::Path {
+                    points: waypoints(&[(0.0, 0.0)]),
+                    ..ok()
+                },
+                "path.points",
+            ),
+            (
+                pb::Path {
+                    speed: Some(0.0),
+                    ..ok()
+                },
+                "path.speed",
+            ),
+            (
+                pb::Path {
+                    speed: Some(0.31),
+                    ..ok()
+                },
+                "path.speed",
+            ),
+            (pb::Path { finish: 7, ..ok() }, "path.finish"),
+        ];
+        for (p, field) in cases {
+            assert_eq!(err_field(&path_session(p.clone())), field, "{p:?}");
+            let e = path(&p, &Config::default()).unwrap_err();
+            assert_eq!(e.field, field);
+        }
+        let both = pb::SessionConfig {
+            goal: Some(pb::Goal::default()),
+            ..path_session(ok())
+        };
+        assert_eq!(err_field(&both), "path");
     }
 }

@@ -13,10 +13,12 @@
 
 pub mod convert;
 pub mod mpc;
+pub mod path;
 
 pub use convert::ProtoDefaults;
 pub use freepush_model::{FrictionModel, Model, ObjectParams, ParamError, RobotParams};
 pub use mpc::{HessianStrategy, MpcSettings};
+pub use path::{BoxPath, PathFinish, PathStatus, PathTracker};
 
 use freepush_proto::v1 as pb;
 use serde::Serialize;

@@ -71,6 +71,19 @@ pub struct MpcSettings {
     /// iterations and buys nothing measurable in closed loop). Range
     /// [1e-15, 1].
     pub tol: f64,
+    /// Path goals only: weight of the box's squared distance across the
+    /// path to its reference at every interval (the reference advances
+    /// along the path at the path's speed from the box's progress).
+    /// Default 3, chosen with `path_lag_fraction` on the physics plant
+    /// (BENCHMARKS.md, "Paths and stable pushing"). Range [0, 10⁶].
+    pub path_weight: f64,
+    /// Path goals only: weight of the error *along* the path (lag behind
+    /// or lead on the reference) as a fraction of `path_weight`, the
+    /// weight across it. Below 1, a box that lags is pulled back onto the
+    /// path rather than along a chord to the reference (1 cut the corners
+    /// of the S-curve by 0.11 m on the physics plant, 0.1 stalled it).
+    /// Default 0.3. Range [0, 1].
+    pub path_lag_fraction: f64,
 }
 
 impl Default for MpcSettings {
@@ -89,6 +102,8 @@ impl Default for MpcSettings {
             max_iter: 100,
             hessian: HessianStrategy::default(),
             tol: 1e-4,
+            path_weight: 3.0,
+            path_lag_fraction: 0.3,
         }
     }
 }
@@ -129,7 +144,9 @@ impl MpcSettings {
         }
         check_range("mpc.deadline_ms", self.deadline_ms, 1.0, MAX_DEADLINE_MS)?;
         check_count("mpc.max_iter", self.max_iter as usize, 1, MAX_ITER as usize)?;
-        check_range("mpc.tol", self.tol, 1e-15, 1.0)
+        check_range("mpc.tol", self.tol, 1e-15, 1.0)?;
+        check_range("mpc.path_weight", self.path_weight, 0.0, 1e6)?;
+        check_range("mpc.path_lag_fraction", self.path_lag_fraction, 0.0, 1.0)
     }
 
     /// Bound on |φ|, rad.

@@ -132,7 +132,16 @@ fn object() -> impl Strategy<Value = pb::ObjectParams> {
 
 fn mpc() -> impl Strategy<Value = pb::MpcSettings> {
     (
-        (count(), field(), count(), weights(3), weights(2), field()),
+        (
+            count(),
+            field(),
+            count(),
+            weights(3),
+            weights(2),
+            field(),
+            field(),
+            field(),
+        ),
         (
             field(),
             field(),
@@ -145,7 +154,16 @@ fn mpc() -> impl Strategy<Value = pb::MpcSettings> {
     )
         .prop_map(
             |(
-                (horizon, dt, substeps, q, r, stage_position_weight),
+                (
+                    horizon,
+                    dt,
+                    substeps,
+                    q,
+                    r,
+                    stage_position_weight,
+                    path_weight,
+                    path_lag_fraction,
+                ),
                 (phi_max_deg, d_margin, min_push_force, deadline_ms, max_iter, hessian, tol),
             )| pb::MpcSettings {
                 horizon,
@@ -161,8 +179,34 @@ fn mpc() -> impl Strategy<Value = pb::MpcSettings> {
                 max_iter,
                 hessian,
                 tol,
+                path_weight,
+                path_lag_fraction,
             },
         )
+}
+
+/// A path message: a few waypoints, any of them odd, any speed and finish.
+fn path() -> impl Strategy<Value = pb::Path> {
+    (
+        proptest::collection::vec((double(), double(), field()), 0..6),
+        field(),
+        enum_number(),
+        any::<bool>(),
+    )
+        .prop_map(|(points, speed, finish, repeat)| {
+            let mut points: Vec<pb::Waypoint> = points
+                .into_iter()
+                .map(|(x, y, theta)| pb::Waypoint { x, y, theta })
+                .collect();
+            if repeat && !points.is_empty() {
+                points.push(points[points.len() - 1]);
+            }
+            pb::Path {
+                points,
+                speed,
+                finish,
+            }
+        })
 }
 
 /// A configuration message with any of its parts missing.
@@ -263,6 +307,7 @@ proptest! {
     fn any_session_config_is_refused_or_usable(
         config in proptest::option::of(proto_config()),
         goal in proptest::option::weighted(0.9, goal()),
+        path in proptest::option::weighted(0.2, path()),
         include_plan in any::<bool>(),
         goal_tolerance in field(),
         contact_tolerance in field(),
@@ -275,12 +320,19 @@ proptest! {
             goal_tolerance,
             contact_tolerance,
             session_name: name.clone(),
+            path,
         };
         let defaults = ProtoDefaults::default();
         if let Ok(setup) = SessionSetup::from_proto(&s, &defaults) {
             check_accepted(&setup.config, &defaults)?;
             prop_assert!(setup.settings.validate().is_ok());
             prop_assert!(bounded(&setup.goal.0));
+            if let Some(p) = &setup.path {
+                prop_assert!(p.points().len() >= 2);
+                prop_assert!(p.length().is_finite() && p.length() > 0.0);
+                prop_assert!(p.speed() > 0.0 && p.speed() <= setup.config.robot.v_max);
+                prop_assert_eq!(setup.goal.0, p.end_goal());
+            }
             prop_assert!(setup.name.chars().count() <= MAX_NAME_CHARS);
             prop_assert!(name.starts_with(&setup.name));
         }

@@ -69,6 +69,13 @@ pub struct Step {
     /// so time spent queued for the worker is taken from the solve.
     #[prost(uint64, tag = "5")]
     pub deadline_monotonic_ns: u64,
+    /// Follow the session's path instead of going to `goal`.
+    #[prost(bool, tag = "30")]
+    pub follow_path: bool,
+    /// A new path for the session (canonical message), sent with the
+    /// first step after it changes.
+    #[prost(message, optional, tag = "31")]
+    pub path: Option<pb::Path>,
 }
 
 /// `CLOCK_MONOTONIC` in nanoseconds: one clock for the front and the workers
@@ -272,6 +279,16 @@ mod tests {
                 goal: vec![1.0, 2.0, -0.1],
                 include_plan: true,
                 deadline_monotonic_ns: 123_456_789,
+                follow_path: true,
+                path: Some(pb::Path {
+                    points: vec![pb::Waypoint {
+                        x: 1.0,
+                        y: 2.0,
+                        theta: Some(0.5),
+                    }],
+                    speed: Some(0.2),
+                    finish: 2,
+                }),
             })),
         };
         let bytes = frame(&req);

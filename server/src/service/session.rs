@@ -24,6 +24,7 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
+use freepush_config::{BoxPath, PathFinish, PathTracker};
 use freepush_model::{ContactEstimate, Model, Observation};
 use freepush_proto::v1 as pb;
 use tokio::sync::{mpsc, watch, Notify};
@@ -91,10 +92,19 @@ struct Pending {
     estimate: ContactEstimate,
 }
 
+/// What a session pushes the box to: a pose goal, or a path ending at it.
+#[derive(Clone, Default)]
+struct Target {
+    goal: [f64; 3],
+    path: Option<Arc<BoxPath>>,
+    /// Counts the changes, so the worker is sent a new path once.
+    version: u64,
+}
+
 #[derive(Default)]
 struct Slot {
     pending: Option<Pending>,
-    goal: [f64; 3],
+    target: Target,
     dropped: u64,
     closed: bool,
     error: Option<Status>,
@@ -117,7 +127,7 @@ impl Inbox {
 }
 
 enum Next {
-    Observation(Box<Pending>, [f64; 3]),
+    Observation(Box<Pending>, Target),
     End,
     Fail(Status),
 }
@@ -152,6 +162,7 @@ pub async fn run(
             let what = match other {
                 pb::control_request::Msg::Observation(_) => "an observation",
                 pb::control_request::Msg::Goal(_) => "a goal",
+                pb::control_request::Msg::Path(_) => "a path",
                 pb::control_request::Msg::Config(_) => unreachable!(),
             };
             let _ = out
@@ -207,7 +218,11 @@ pub async fn run(
 
     let inbox = Arc::new(Inbox {
         slot: Mutex::new(Slot {
-            goal: setup.goal.0,
+            target: Target {
+                goal: setup.goal.0,
+                path: setup.path.clone(),
+                version: 0,
+            },
             ..Slot::default()
         }),
         notify: Notify::new(),
@@ -215,7 +230,7 @@ pub async fn run(
     let reader = tokio::spawn(read_loop(
         inbound,
         inbox.clone(),
-        setup.config.model(),
+        setup.config.clone(),
         ctx.clone(),
         id,
     ));
@@ -248,10 +263,11 @@ impl Drop for StatsEntry<'_> {
 async fn read_loop(
     mut inbound: Streaming<pb::ControlRequest>,
     inbox: Arc<Inbox>,
-    model: Model,
+    config: crate::Config,
     ctx: Arc<Ctx>,
     id: u64,
 ) {
+    let model: Model = config.model();
     let mut previous: Option<(Observation, ContactEstimate)> = None;
     let mut rate = ReadRate::new(Instant::now());
     loop {
@@ -304,7 +320,24 @@ async fn read_loop(
                 inbox.notify.notify_one();
             }
             Some(pb::control_request::Msg::Goal(g)) => match convert::goal(&g) {
-                Ok(g) => lock(&inbox.slot).goal = g.0,
+                Ok(g) => {
+                    let t = &mut lock(&inbox.slot).target;
+                    t.goal = g.0;
+                    t.path = None;
+                    t.version += 1;
+                }
+                Err(e) => {
+                    inbox.fail(convert::invalid_argument(e));
+                    return;
+                }
+            },
+            Some(pb::control_request::Msg::Path(p)) => match convert::path(&p, &config) {
+                Ok(p) => {
+                    let t = &mut lock(&inbox.slot).target;
+                    t.goal = p.end_goal();
+                    t.path = Some(Arc::new(p));
+                    t.version += 1;
+                }
                 Err(e) => {
                     inbox.fail(convert::invalid_argument(e));
                     return;
@@ -369,6 +402,11 @@ async fn process_loop(
     id: u64,
 ) -> Result<u64, Status> {
     let mut replies = 0u64;
+    // The target version whose path the worker has, and the box's
+    // progress on the current path.
+    let mut worker_version: Option<u64> = None;
+    let mut tracker = PathTracker::new();
+    let mut tracked_version = 0u64;
     loop {
         let next = loop {
             {
@@ -377,7 +415,7 @@ async fn process_loop(
                     break Next::Fail(e);
                 }
                 if let Some(p) = s.pending.take() {
-                    break Next::Observation(Box::new(p), s.goal);
+                    break Next::Observation(Box::new(p), s.target.clone());
                 }
                 if s.closed {
                     break Next::End;
@@ -392,8 +430,8 @@ async fn process_loop(
                 _ = out.closed() => break Next::End,
             }
         };
-        let (p, goal) = match next {
-            Next::Observation(p, goal) => (p, goal),
+        let (p, target) = match next {
+            Next::Observation(p, target) => (p, target),
             Next::End => return Ok(replies),
             Next::Fail(e) => return Err(e),
         };
@@ -402,10 +440,18 @@ async fn process_loop(
         if out.is_closed() {
             return Ok(replies);
         }
-        let mut reply = tokio::select! {
-            r = answer(ctx, setup, pin, &p, goal, id) => r?,
+        if tracked_version != target.version {
+            tracked_version = target.version;
+            tracker = PathTracker::new();
+        }
+        let send_path = target.path.is_some() && worker_version != Some(target.version);
+        let (mut reply, called_worker) = tokio::select! {
+            r = answer(ctx, setup, pin, &p, &target, &mut tracker, send_path, id) => r?,
             _ = out.closed() => return Ok(replies),
         };
+        if send_path && called_worker {
+            worker_version = Some(target.version);
+        }
         reply.dropped_observations = lock(&inbox.slot).dropped;
         let server_time = p.received.elapsed();
         reply.server_time_us = micros(server_time);
@@ -442,31 +488,48 @@ fn reply_record(reply: &pb::ControlReply, server_time: Duration) -> Option<StepR
     })
 }
 
+#[allow(clippy::too_many_arguments)]
 async fn answer(
     ctx: &Ctx,
     setup: &SessionSetup,
     pin: &Pin,
     p: &Pending,
-    goal: [f64; 3],
+    target: &Target,
+    tracker: &mut PathTracker,
+    send_path: bool,
     id: u64,
-) -> Result<pb::ControlReply, Status> {
+) -> Result<(pb::ControlReply, bool), Status> {
     let object = p.observation.object;
-    let goal_distance = (object[0] - goal[0]).hypot(object[1] - goal[1]);
+    let goal = target.goal;
+    let mut goal_distance = (object[0] - goal[0]).hypot(object[1] - goal[1]);
     let separation = p.estimate.separation;
     let contact_lost = setup
         .config
         .model()
         .contact_lost(&p.estimate, setup.settings.contact_tolerance);
-    let goal_reached = goal_distance <= setup.settings.goal_tolerance;
+    let mut goal_reached = goal_distance <= setup.settings.goal_tolerance;
+    // A path that holds its end keeps solving after arriving.
+    let mut hold = false;
+    let mut path_status = None;
+    if let Some(path) = &target.path {
+        let status = tracker.observe(path, [object[0], object[1]]);
+        goal_distance = status.end_distance;
+        goal_reached = status.at_end(setup.settings.goal_tolerance);
+        hold = path.finish() == PathFinish::Hold;
+        path_status = Some(status);
+    }
     let mut reply = pb::ControlReply {
         seq: p.seq,
         goal_distance,
         contact_separation: separation,
         contact_lost,
         goal_reached,
+        path_progress: path_status.map_or(0.0, |s| s.progress),
+        path_remaining: path_status.map_or(0.0, |s| s.remaining),
+        lateral_error: path_status.map_or(0.0, |s| s.lateral_error),
         ..Default::default()
     };
-    if contact_lost || goal_reached {
+    if contact_lost || (goal_reached && !hold) {
         // No solve: stop the robot.
         reply.source = pb::CommandSource::Stop as i32;
         reply.status = if contact_lost {
@@ -476,7 +539,7 @@ async fn answer(
             ctx.stats.goal_reached();
             pb::SolveStatus::Unspecified
         } as i32;
-        return Ok(reply);
+        return Ok((reply, false));
     }
     let sent = Instant::now();
     let budget = Duration::from_secs_f64(setup.config.mpc.deadline_ms / 1e3);
@@ -490,6 +553,12 @@ async fn answer(
             goal: goal.to_vec(),
             include_plan: setup.settings.include_plan,
             deadline_monotonic_ns,
+            follow_path: target.path.is_some(),
+            path: target
+                .path
+                .as_ref()
+                .filter(|_| send_path)
+                .map(|p| convert::path_to_proto(p)),
         }))
         .await
         .map_err(Status::from)?;
@@ -512,7 +581,7 @@ async fn answer(
     reply.stalled = r.stalled;
     reply.adjusted_fields = r.adjustments.into_iter().map(|a| a.field).collect();
     reply.plan = r.plan;
-    Ok(reply)
+    Ok((reply, true))
 }
 
 #[cfg(test)]

@@ -122,6 +122,21 @@ impl Worker {
                 format!("session {} is not open on this worker", s.session),
             )
         })?;
+        if let Some(p) = &s.path {
+            let path =
+                convert::path_from_proto(p, controller.config()).map_err(|e| wire::Failure {
+                    kind: FailureKind::InvalidArgument as i32,
+                    message: format!("path.{e}"),
+                    field: format!("path.{}", e.field),
+                })?;
+            controller.set_path(Some(std::sync::Arc::new(path)));
+        }
+        if s.follow_path && controller.path().is_none() {
+            return Err(failure(
+                FailureKind::Internal,
+                "a path step for a session without a path",
+            ));
+        }
         let mut late = false;
         if s.deadline_monotonic_ns > 0 {
             // What is left of the budget after the queue. A step that is
@@ -140,7 +155,15 @@ impl Worker {
             let out = controller.skip(&state);
             return Ok(response::Body::Stepped(step_result(&out, s.include_plan)));
         }
-        match catch_unwind(AssertUnwindSafe(|| controller.step(&state, goal))) {
+        let follow = s.follow_path;
+        let stepped = catch_unwind(AssertUnwindSafe(|| {
+            if follow {
+                controller.step_path(&state)
+            } else {
+                controller.step(&state, goal)
+            }
+        }));
+        match stepped {
             Ok(Ok(out)) => Ok(response::Body::Stepped(step_result(&out, s.include_plan))),
             Ok(Err(e)) => Err(failure(FailureKind::Internal, format!("controller: {e}"))),
             Err(panic) => {

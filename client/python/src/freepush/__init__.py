@@ -20,6 +20,7 @@ from freepush.convert import (
     session_config,
     to_config,
     to_goal,
+    to_path,
     to_observation,
     to_state,
 )
@@ -49,6 +50,7 @@ __all__ = [
     "session_config",
     "to_config",
     "to_goal",
+    "to_path",
     "to_observation",
     "to_state",
 ]

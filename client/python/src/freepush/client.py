@@ -22,6 +22,7 @@ from freepush.convert import (
     ConfigLike,
     ControlLike,
     GoalLike,
+    PathLike,
     StateLike,
     session_config,
     to_config,
@@ -260,11 +261,13 @@ class Client:
         config: ConfigLike | pb.SessionConfig = None,
         goal: GoalLike | None = None,
         *,
+        path: PathLike | None = None,
         reconnect: bool = True,
         reply_timeout: float | None = None,
         **session_opts: Any,
     ) -> Session:
-        """Opens a control stream pushing the object to ``goal``.
+        """Opens a control stream pushing the object to ``goal``, or along
+        ``path`` (a list of ``(x, y)`` waypoints, a dict or a ``Path``).
 
         ``config`` is a ``Config`` (message or dict, ``None`` for the server's
         defaults) or a whole ``SessionConfig``; ``session_opts`` are the other
@@ -278,7 +281,7 @@ class Client:
             with client.session({"mpc": {"horizon": 20}}, goal=(1.5, 0.0)) as s:
                 reply = s.step(observation)
         """
-        message = session_config(config, goal, **session_opts)
+        message = session_config(config, goal, path=path, **session_opts)
         return Session(self, message, reconnect=reconnect, reply_timeout=reply_timeout)
 
     def close(self) -> None:

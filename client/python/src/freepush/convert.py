@@ -49,6 +49,7 @@ MessageDesc = Any
 
 ConfigLike = Union[pb.Config, Mapping[str, Any], None]
 GoalLike = Union[pb.Goal, Mapping[str, Any], Sequence[float]]
+PathLike = Union[pb.Path, Mapping[str, Any], Sequence[Sequence[float]]]
 StateLike = Union[pb.State, Sequence[float]]
 ControlLike = Union[pb.ControlInput, Mapping[str, Any], Sequence[float]]
 PoseLike = Union[pb.Pose2D, Mapping[str, Any], Sequence[float]]
@@ -318,6 +319,16 @@ def to_goal(goal: GoalLike, path: str = "goal") -> pb.Goal:
     return to_message(pb.Goal, goal, path)
 
 
+def to_path(value: PathLike, path: str = "path") -> pb.Path:
+    """A ``Path`` from a message, a dict (``{"points": [(x, y), ...],
+    "speed": 0.15, "finish": "stop"}``) or a list of ``(x, y)`` /
+    ``(x, y, theta)`` waypoints (the server's default speed, stopping at
+    the end)."""
+    if _is_sequence(value):
+        value = {"points": value}
+    return to_message(pb.Path, value, path)
+
+
 def to_state(state: StateLike, path: str = "state") -> pb.State:
     """A ``State`` from a message or a sequence of its 9 values."""
     message = to_message(pb.State, state, path)
@@ -347,9 +358,11 @@ def to_observation(observation: ObservationLike, path: str = "observation") -> p
 def session_config(
     config: ConfigLike | pb.SessionConfig = None,
     goal: GoalLike | None = None,
+    path: PathLike | None = None,
     **options: Any,
 ) -> pb.SessionConfig:
-    """The first message of a control stream.
+    """The first message of a control stream: pushing the box to ``goal``,
+    or along ``path`` (see :func:`to_path`); exactly one of the two.
 
     ``config`` is a ``Config`` (message or dict) or a whole ``SessionConfig``
     (then ``goal`` and ``options`` override its fields). A dict may also
@@ -385,12 +398,16 @@ def session_config(
         message = pb.SessionConfig(config=to_config(config))
     if goal is not None:
         message.goal.CopyFrom(to_goal(goal))
-    for reserved in ("config", "goal"):
+    if path is not None:
+        message.path.CopyFrom(to_path(path))
+    for reserved in ("config", "goal", "path"):
         if reserved in options:
             raise InputError(reserved, "pass it as the positional argument, not as an option")
     fill_message(message, options, "")
-    if not message.HasField("goal"):
-        raise InputError("goal", "is required")
+    if message.HasField("goal") and message.HasField("path"):
+        raise InputError("path", "give either goal or path, not both")
+    if not (message.HasField("goal") or message.HasField("path")):
+        raise InputError("goal", "is required (or a path)")
     return message
 
 

@@ -36,7 +36,7 @@ from typing import TYPE_CHECKING, Union
 
 import grpc
 
-from freepush.convert import GoalLike, ObservationLike, to_goal, to_observation
+from freepush.convert import GoalLike, ObservationLike, PathLike, to_goal, to_observation, to_path
 from freepush.errors import FreepushError, from_rpc_error
 from freepush.v1 import freepush_pb2 as pb
 
@@ -265,8 +265,20 @@ class Session:
         if self._closed:
             raise FreepushError(grpc.StatusCode.FAILED_PRECONDITION, "the session is closed")
         message = to_goal(goal)
+        self._config.ClearField("path")
         self._config.goal.CopyFrom(message)
         self._stream.send(pb.ControlRequest(goal=message))
+
+    def set_path(self, path: PathLike) -> None:
+        """Makes the running session follow ``path`` (see
+        :func:`freepush.convert.to_path`; kept for reconnects). Replies then
+        report ``path_progress``, ``path_remaining`` and ``lateral_error``."""
+        if self._closed:
+            raise FreepushError(grpc.StatusCode.FAILED_PRECONDITION, "the session is closed")
+        message = to_path(path)
+        self._config.ClearField("goal")
+        self._config.path.CopyFrom(message)
+        self._stream.send(pb.ControlRequest(path=message))
 
     def close(self, timeout: float = 2.0) -> None:
         """Ends the stream: half-closes it, waits up to ``timeout`` seconds
