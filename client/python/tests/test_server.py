@@ -168,7 +168,7 @@ def test_set_goal_changes_the_goal_of_the_running_session(client: freepush.Clien
 
 def test_a_path_session_reports_progress_and_refuses_bad_paths(client: freepush.Client) -> None:
     points = [(CONTACT_X, 0.0), (CONTACT_X + 1.0, 0.0), (CONTACT_X + 1.5, 0.5)]
-    with client.session(None, path=points, reply_timeout=30.0) as s:
+    with client.session({"mpc": {"deadline_ms": 1000}}, path=points, reply_timeout=30.0) as s:
         first = s.step(start_observation(0))
         assert first.path_progress == pytest.approx(0.0)
         assert first.path_remaining == pytest.approx(1.0 + math.hypot(0.5, 0.5))
