@@ -278,12 +278,7 @@ impl Controller {
                 PushProblem::new(&self.config)
             };
             self.solver = Solver::new(problem, &ipopt_options(&self.config))?;
-            self.warm_source = None;
-            self.fallback = None;
-            self.restart_cooldown = 0;
-            self.skipped = 0;
-            self.goal = None;
-            self.progress.reset();
+            self.forget_plan();
         }
         Ok(())
     }
@@ -299,17 +294,24 @@ impl Controller {
         Ok(())
     }
 
-    /// Forgets the previous plan: the next step starts cold.
+    /// Forgets the previous plan and the progress along the path: the
+    /// next step starts cold.
     pub fn reset(&mut self) {
+        self.forget_plan();
+        if let Some((_, tracker)) = &mut self.path {
+            *tracker = PathTracker::new();
+        }
+    }
+
+    /// Forgets the previous plan (warm start, fallback, restarts and
+    /// progress watch): the next step starts cold.
+    fn forget_plan(&mut self) {
         self.warm_source = None;
         self.fallback = None;
         self.restart_cooldown = 0;
         self.skipped = 0;
         self.goal = None;
         self.progress.reset();
-        if let Some((_, tracker)) = &mut self.path {
-            *tracker = PathTracker::new();
-        }
     }
 
     /// Clamps the measured state into the OCP's bounds.

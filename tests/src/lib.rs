@@ -703,3 +703,23 @@ where
         tokio::time::sleep(Duration::from_millis(20)).await;
     }
 }
+
+/// `status` is INVALID_ARGUMENT, its message `field: reason`, and its
+/// `BadRequest` detail names `field`; `what` says which request it was.
+pub fn assert_invalid_argument(what: &str, status: &tonic::Status, field: &str) {
+    use tonic_types::StatusExt;
+    assert_eq!(
+        status.code(),
+        tonic::Code::InvalidArgument,
+        "{what}: {status:?}"
+    );
+    assert!(
+        status.message().starts_with(&format!("{field}: ")),
+        "{what}: the message should name `{field}`: {status:?}"
+    );
+    let details = status.get_error_details();
+    let bad = details
+        .bad_request()
+        .unwrap_or_else(|| panic!("{what}: no BadRequest detail: {status:?}"));
+    assert_eq!(bad.field_violations[0].field, field, "{what}: {status:?}");
+}

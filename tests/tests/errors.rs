@@ -11,13 +11,13 @@ use std::time::Duration;
 use freepush_client::config::ConfigBuilder;
 use freepush_client::{pb, Error};
 use freepush_e2e::{
-    effective_config, eventually, free_port, goal_msg, goal_session, lock_step, metrics,
-    model_plant, observation, observe, pose, session_config, Server, Stream, START,
+    assert_invalid_argument, effective_config, eventually, free_port, goal_msg, goal_session,
+    lock_step, metrics, model_plant, observation, observe, pose, session_config, Server, Stream,
+    START,
 };
 use pb::control_request::Msg;
 use tokio_stream::StreamExt;
 use tonic::Code;
-use tonic_types::StatusExt;
 
 fn goal() -> pb::Goal {
     pb::Goal {
@@ -47,21 +47,6 @@ fn check(what: &str, err: Error, code: Code, field: &str) {
         message.starts_with(&format!("{field}: ")),
         "{what}: the message should name `{field}`: {message}"
     );
-}
-
-/// `status` is INVALID_ARGUMENT, its message `field: reason`, and its
-/// `BadRequest` detail names `field`.
-fn check_status(what: &str, status: &tonic::Status, field: &str) {
-    assert_eq!(status.code(), Code::InvalidArgument, "{what}: {status:?}");
-    assert!(
-        status.message().starts_with(&format!("{field}: ")),
-        "{what}: the message should name `{field}`: {status:?}"
-    );
-    let details = status.get_error_details();
-    let bad = details
-        .bad_request()
-        .unwrap_or_else(|| panic!("{what}: no BadRequest detail: {status:?}"));
-    assert_eq!(bad.field_violations[0].field, field, "{what}: {status:?}");
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -171,7 +156,7 @@ async fn bad_inputs_get_their_documented_status_and_the_server_keeps_serving() {
             .await;
         let status = stream.next().await.expect_err(what);
         eprintln!("Control {what}: {status:?}");
-        check_status(what, &status, field);
+        assert_invalid_argument(what, &status, field);
         if field == "config.mpc.horizon" {
             assert_eq!(
                 status.message(),
@@ -191,7 +176,7 @@ async fn bad_inputs_get_their_documented_status_and_the_server_keeps_serving() {
         stream.send(Msg::Observation(o)).await;
         let status = stream.next().await.expect_err("a NaN observation");
         eprintln!("Control NaN observation: {status:?}");
-        check_status("NaN observation", &status, "observation.object.x");
+        assert_invalid_argument("NaN observation", &status, "observation.object.x");
     }
 
     // Control: an observation before the config.

@@ -17,8 +17,8 @@ use std::time::{Duration, Instant};
 use freepush_client::config::{ConfigBuilder, Hessian};
 use freepush_client::pb;
 use freepush_e2e::{
-    effective, eventually, goal_ahead, model_plant, observation, observe, pose, session_config,
-    Server, Stream, START,
+    assert_invalid_argument, effective, eventually, goal_ahead, model_plant, observation, observe,
+    pose, session_config, Server, Stream, START,
 };
 use freepush_plant::Plant;
 use freepush_proto::v1::free_push_client::FreePushClient;
@@ -27,7 +27,6 @@ use tokio::task::JoinHandle;
 use tokio_stream::wrappers::ReceiverStream;
 use tonic::transport::Channel;
 use tonic::Code;
-use tonic_types::StatusExt;
 
 /// How long the good robot streams, s (the hostile corpus runs within).
 const GOOD_SECONDS: f64 = 40.0;
@@ -103,21 +102,6 @@ fn quantile(v: &[f64], q: f64) -> f64 {
     let mut v = v.to_vec();
     v.sort_by(f64::total_cmp);
     v[((v.len() - 1) as f64 * q).round() as usize]
-}
-
-/// `status` is INVALID_ARGUMENT naming `field` in its message and its
-/// `BadRequest` detail.
-fn invalid(what: &str, status: &tonic::Status, field: &str) {
-    assert_eq!(status.code(), Code::InvalidArgument, "{what}: {status:?}");
-    assert!(
-        status.message().starts_with(&format!("{field}: ")),
-        "{what}: the message should name `{field}`: {status:?}"
-    );
-    let details = status.get_error_details();
-    let bad = details
-        .bad_request()
-        .unwrap_or_else(|| panic!("{what}: no BadRequest detail: {status:?}"));
-    assert_eq!(bad.field_violations[0].field, field, "{what}");
 }
 
 fn mpc(m: pb::MpcSettings) -> pb::Config {
@@ -380,7 +364,7 @@ async fn unary_corpus(server: &Server) {
             })
             .await
             .expect_err(what);
-        invalid(&format!("Plan {what}"), &err, &format!("config.{field}"));
+        assert_invalid_argument(&format!("Plan {what}"), &err, &format!("config.{field}"));
     }
     let plan = |state, goal| pb::PlanRequest {
         config: None,
@@ -424,7 +408,7 @@ async fn unary_corpus(server: &Server) {
         ),
     ] {
         let err = grpc.plan(request).await.expect_err(what);
-        invalid(&format!("Plan {what}"), &err, field);
+        assert_invalid_argument(&format!("Plan {what}"), &err, field);
     }
     // Extreme but accepted: answered, with finite commands.
     let huge = freepush_config::convert::MAX_MAGNITUDE;
@@ -464,7 +448,7 @@ async fn unary_corpus(server: &Server) {
             ))
             .await
             .expect_err(what);
-        invalid(
+        assert_invalid_argument(
             &format!("Simulate {what}"),
             &err,
             &format!("config.{field}"),
@@ -537,7 +521,7 @@ async fn unary_corpus(server: &Server) {
         ),
     ] {
         let err = grpc.simulate(request).await.expect_err(what);
-        invalid(&format!("Simulate {what}"), &err, field);
+        assert_invalid_argument(&format!("Simulate {what}"), &err, field);
     }
     // At the edges of the accepted bounds: answered, every value finite.
     let fast = freepush_config::convert::MAX_SIMULATE_SPEED;
@@ -577,7 +561,7 @@ async fn unary_corpus(server: &Server) {
                 }
             }
             // The documented answer when the model diverges.
-            Err(e) => invalid("diverging simulation", &e, "controls[0]"),
+            Err(e) => assert_invalid_argument("diverging simulation", &e, "controls[0]"),
         }
     }
     // A message over the 1 MiB limit.
@@ -635,7 +619,7 @@ async fn stream_corpus(server: &Server) {
             vec![Msg::Config(session_config(&bad, goal(1.0), what))],
         )
         .await;
-        invalid(
+        assert_invalid_argument(
             &format!("Control {what}"),
             &status,
             &format!("config.{field}"),
@@ -713,7 +697,7 @@ async fn stream_corpus(server: &Server) {
         ),
     ] {
         let status = stream_refusal(&mut grpc, messages).await;
-        invalid(&format!("Control {what}"), &status, field);
+        assert_invalid_argument(&format!("Control {what}"), &status, field);
     }
     // Empty messages, messages out of order.
     let empty = {
@@ -726,7 +710,7 @@ async fn stream_corpus(server: &Server) {
             .into_inner();
         replies.message().await.expect_err("an empty message")
     };
-    invalid("Control empty message", &empty, "msg");
+    assert_invalid_argument("Control empty message", &empty, "msg");
     for (what, messages) in [
         ("an observation first", vec![obs(0.0, 0)]),
         ("a goal first", vec![Msg::Goal(goal(1.0))]),

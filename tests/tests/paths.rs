@@ -8,12 +8,11 @@ use freepush_client::config::{self, SessionConfigBuilder};
 use freepush_client::pb;
 use freepush_config::path::Shape;
 use freepush_e2e::{
-    deadline_config, effective, goal_msg, model_plant, observe, session_config, Server, Stream,
+    assert_invalid_argument, deadline_config, effective, goal_msg, model_plant, observe,
+    session_config, Server, Stream,
 };
 use freepush_plant::Plant;
 use pb::control_request::Msg;
-use tonic::Code;
-use tonic_types::StatusExt;
 
 /// The quarter circle (radius 1.5 m) from the box's start.
 fn quarter_circle(config: &pb::Config) -> Vec<[f64; 2]> {
@@ -131,20 +130,6 @@ async fn a_path_message_turns_a_goal_session_into_a_path_session() {
     assert!((last.goal_distance - to_end).abs() < 1e-9, "{last:?}");
 }
 
-/// `status` is INVALID_ARGUMENT naming `field` (message and BadRequest).
-fn check_status(what: &str, status: &tonic::Status, field: &str) {
-    assert_eq!(status.code(), Code::InvalidArgument, "{what}: {status:?}");
-    assert!(
-        status.message().starts_with(&format!("{field}: ")),
-        "{what}: the message should name `{field}`: {status:?}"
-    );
-    let details = status.get_error_details();
-    let bad = details
-        .bad_request()
-        .unwrap_or_else(|| panic!("{what}: no BadRequest detail: {status:?}"));
-    assert_eq!(bad.field_violations[0].field, field, "{what}: {status:?}");
-}
-
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn invalid_paths_are_refused_naming_the_field() {
     let server = Server::start(&["--workers", "1"]);
@@ -186,7 +171,7 @@ async fn invalid_paths_are_refused_naming_the_field() {
         .await
         .unwrap();
         let status = stream.next().await.expect_err("refused");
-        check_status(&format!("config {field}"), &status, field);
+        assert_invalid_argument(&format!("config {field}"), &status, field);
         // … and in the middle of a session.
         let mut stream = Stream::session(
             &mut grpc,
@@ -202,7 +187,7 @@ async fn invalid_paths_are_refused_naming_the_field() {
                 Ok(None) => panic!("{field}: the stream ended without a status"),
             }
         };
-        check_status(&format!("message {field}"), &status, field);
+        assert_invalid_argument(&format!("message {field}"), &status, field);
     }
     // Both a goal and a path.
     let mut stream = Stream::session(
@@ -215,5 +200,5 @@ async fn invalid_paths_are_refused_naming_the_field() {
     .await
     .unwrap();
     let status = stream.next().await.expect_err("refused");
-    check_status("goal and path", &status, "path");
+    assert_invalid_argument("goal and path", &status, "path");
 }

@@ -362,7 +362,8 @@ fn straight_push_keeps_the_contact_centred() {
     let qdd = model.contact_accelerations(&x, &u);
     assert!(qdd[0].abs() < 1e-12 && qdd[1].abs() < 1e-12);
     let o = ObjectParams::default();
-    let friction = o.mu * o.mass * crate::params::GRAVITY * (o.friction_steepness * 0.2 / 2.0).tanh();
+    let friction =
+        o.mu * o.mass * crate::params::GRAVITY * (o.friction_steepness * 0.2 / 2.0).tanh();
     assert!((model.push_force(&x, &u) - (o.mass * 0.3 + friction)).abs() < 1e-12);
 }
 
