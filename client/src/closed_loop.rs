@@ -126,15 +126,9 @@ impl LoopOutcome {
 
     /// Path runs: RMSE and maximum of the true box's lateral error, m.
     pub fn lateral_error(&self) -> Option<(f64, f64)> {
-        let errors: Vec<f64> = self.steps.iter().filter_map(|s| s.lateral_error).collect();
-        if errors.is_empty() {
-            return None;
-        }
-        let mean_square = errors.iter().map(|e| e * e).sum::<f64>() / errors.len() as f64;
-        Some((
-            mean_square.sqrt(),
-            errors.iter().copied().fold(0.0, f64::max),
-        ))
+        freepush_config::path::lateral_error_summary(
+            self.steps.iter().filter_map(|s| s.lateral_error),
+        )
     }
 
     /// Observations the server skipped (the last reply's session count).

@@ -388,17 +388,19 @@ impl Controller {
                 }
             }
         };
-        let refs: Vec<Reference> = (1..=n)
-            .map(|k| reference(status.progress + path.speed() * dt * k as f64))
-            .collect();
+        let refs = self.solver.problem_mut().references_mut();
+        for (i, r) in refs.iter_mut().enumerate() {
+            *r = reference(status.progress + path.speed() * dt * (i + 1) as f64);
+        }
+        // The terminal goal: the last reference, or the end of a path that
+        // holds it once the horizon reaches past it.
         let s_end = status.progress + path.speed() * dt * n as f64;
+        let last = refs[n - 1];
         let goal = if s_end <= length || run_through {
-            let r = reference(s_end);
-            [r.point[0], r.point[1], r.heading]
+            [last.point[0], last.point[1], last.heading]
         } else {
             end
         };
-        self.solver.problem_mut().set_references(&refs);
         // Stalling is judged on what is left of the path, not on the
         // distance to a reference that moves with the box.
         let left = status.remaining + status.lateral_error;

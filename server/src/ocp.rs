@@ -103,7 +103,7 @@ impl PushProblem {
     }
 
     /// The tracking problem (path goals): references all at the start
-    /// with zero weight until [`PushProblem::set_references`].
+    /// with zero weight until set ([`PushProblem::references_mut`]).
     pub fn tracking(config: &Config) -> Self {
         Self::build(config, true)
     }
@@ -190,10 +190,10 @@ impl PushProblem {
     }
 
     /// Tracking problems: the reference position and weight of each state
-    /// `xᵏ`, k = 1..=N (one entry each).
-    pub fn set_references(&mut self, refs: &[Reference]) {
+    /// `xᵏ`, k = 1..=N (index k-1), to be set before each solve.
+    pub fn references_mut(&mut self) -> &mut [Reference] {
         debug_assert!(self.tracking);
-        self.refs.copy_from_slice(refs);
+        &mut self.refs
     }
 
     /// Variable bounds (constant for a given configuration).
@@ -246,19 +246,28 @@ impl PushProblem {
     /// Objective terms of the object pose at state `xᵏ`: terminal and
     /// stage costs.
     fn pose_cost<T: freepush_model::Scalar>(&self, p: [T; 3], k: usize) -> T {
-        let terminal = k == self.horizon;
         if self.tracking {
             return self.tracking_cost(p, k);
         }
         let g = self.goal;
         let dx = p[0] - g[0];
         let dy = p[1] - g[1];
-        let mut c = (dx * dx + dy * dy) * self.stage_weight;
-        if terminal {
-            c += dx * dx * self.q[0] + dy * dy * self.q[1];
-            if self.q[2] != 0.0 {
-                c += ((p[2] - g[2]).cos() * -1.0 + 1.0) * (2.0 * self.q[2]);
-            }
+        let c = (dx * dx + dy * dy) * self.stage_weight;
+        if k == self.horizon {
+            self.plus_terminal_cost(c, p)
+        } else {
+            c
+        }
+    }
+
+    /// `c` plus the terminal cost of the pose goal, Q-weighted, at pose `p`.
+    fn plus_terminal_cost<T: freepush_model::Scalar>(&self, mut c: T, p: [T; 3]) -> T {
+        let g = self.goal;
+        let dx = p[0] - g[0];
+        let dy = p[1] - g[1];
+        c += dx * dx * self.q[0] + dy * dy * self.q[1];
+        if self.q[2] != 0.0 {
+            c += ((p[2] - g[2]).cos() * -1.0 + 1.0) * (2.0 * self.q[2]);
         }
         c
     }
@@ -272,17 +281,12 @@ impl PushProblem {
         let (sin, cos) = r.heading.sin_cos();
         let lag = dx * cos + dy * sin;
         let lateral = dy * cos - dx * sin;
-        let mut c = lateral * lateral * r.lateral_weight + lag * lag * r.lag_weight;
+        let c = lateral * lateral * r.lateral_weight + lag * lag * r.lag_weight;
         if k == self.horizon {
-            let g = self.goal;
-            let gx = p[0] - g[0];
-            let gy = p[1] - g[1];
-            c += gx * gx * self.q[0] + gy * gy * self.q[1];
-            if self.q[2] != 0.0 {
-                c += ((p[2] - g[2]).cos() * -1.0 + 1.0) * (2.0 * self.q[2]);
-            }
+            self.plus_terminal_cost(c, p)
+        } else {
+            c
         }
-        c
     }
 
     fn pose_cost_derivatives(&self, x: &State, k: usize) -> (f64, [f64; 5], [[f64; 5]; 5]) {
@@ -586,15 +590,15 @@ mod tests {
         p.set_initial_state([0.1, -0.2, 0.3, 0.15, 0.1, 0.2, 0.05, 0.1, -0.05]);
         p.set_goal([1.5, 0.7, 0.4]);
         if tracking {
-            let refs: Vec<Reference> = (1..=4)
-                .map(|k| Reference {
-                    point: [0.5 + 0.1 * k as f64, -0.05 * k as f64],
-                    heading: 0.4 * k as f64,
-                    lateral_weight: [0.7, 1.3, 0.0, 2.0][k - 1],
-                    lag_weight: 0.3 * k as f64,
-                })
-                .collect();
-            p.set_references(&refs);
+            for (i, r) in p.references_mut().iter_mut().enumerate() {
+                let k = (i + 1) as f64;
+                *r = Reference {
+                    point: [0.5 + 0.1 * k, -0.05 * k],
+                    heading: 0.4 * k,
+                    lateral_weight: [0.7, 1.3, 0.0, 2.0][i],
+                    lag_weight: 0.3 * k,
+                };
+            }
         }
         p
     }

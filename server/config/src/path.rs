@@ -135,15 +135,21 @@ impl BoxPath {
         [b[0], b[1], theta]
     }
 
-    /// The point at arc length `s`, clamped to the path.
-    pub fn point_at(&self, s: f64) -> [f64; 2] {
+    /// The segment `i` (from point i to i+1) that arc length `s`, clamped
+    /// to the path, lies on: `cum[i] ≤ s ≤ cum[i+1]`; and the clamped `s`.
+    fn segment_at(&self, s: f64) -> (usize, f64) {
         let s = s.clamp(0.0, self.length());
-        // The segment i with cum[i] ≤ s ≤ cum[i+1].
         let i = self
             .cum
             .partition_point(|&c| c <= s)
             .clamp(1, self.points.len() - 1)
             - 1;
+        (i, s)
+    }
+
+    /// The point at arc length `s`, clamped to the path.
+    pub fn point_at(&self, s: f64) -> [f64; 2] {
+        let (i, s) = self.segment_at(s);
         let (a, b) = (self.points[i], self.points[i + 1]);
         let t = (s - self.cum[i]) / (self.cum[i + 1] - self.cum[i]);
         [a[0] + t * (b[0] - a[0]), a[1] + t * (b[1] - a[1])]
@@ -151,12 +157,7 @@ impl BoxPath {
 
     /// Direction of the path at arc length `s` (of the segment it is on).
     pub fn heading_at(&self, s: f64) -> f64 {
-        let s = s.clamp(0.0, self.length());
-        let i = self
-            .cum
-            .partition_point(|&c| c <= s)
-            .clamp(1, self.points.len() - 1)
-            - 1;
+        let (i, _) = self.segment_at(s);
         let (a, b) = (self.points[i], self.points[i + 1]);
         (b[1] - a[1]).atan2(b[0] - a[0])
     }
@@ -313,6 +314,18 @@ impl PathTracker {
             end_distance: (p[0] - end[0]).hypot(p[1] - end[1]),
         }
     }
+}
+
+/// RMSE and maximum of the lateral errors of a run's steps, m (`None` for
+/// a run without any: not a path run).
+pub fn lateral_error_summary(errors: impl IntoIterator<Item = f64>) -> Option<(f64, f64)> {
+    let (mut n, mut sum_sq, mut max) = (0usize, 0.0, 0.0_f64);
+    for e in errors {
+        n += 1;
+        sum_sq += e * e;
+        max = max.max(e);
+    }
+    (n > 0).then(|| ((sum_sq / n as f64).sqrt(), max))
 }
 
 #[cfg(test)]
