@@ -220,6 +220,11 @@ pub struct ScenarioReport {
     pub iterations: Iterations,
     /// Solver wall time of the first, cold step, ms.
     pub cold_solve_ms: f64,
+    /// Ipopt iterations of the first step.
+    pub cold_iterations: u32,
+    /// Whether the first step began from a cold-start template (of an
+    /// earlier scenario of the same bench run) instead of a rollout.
+    pub cold_templated: bool,
     /// Longest observation-to-command time of any step, ms (what the
     /// service reports as `server_time_us`, less transport).
     pub max_server_time_ms: f64,
@@ -237,6 +242,10 @@ pub struct BenchReport {
     pub scenarios: Vec<ScenarioReport>,
     /// Median over the scenarios of the cold first step, ms.
     pub cold_solve_ms: f64,
+    /// The same median over the first steps that began from a rollout,
+    /// and over those that began from a template (null if none did).
+    pub cold_rollout_ms: Option<f64>,
+    pub cold_template_ms: Option<f64>,
     pub horizon: usize,
     pub hessian: crate::HessianStrategy,
 }
@@ -309,6 +318,8 @@ pub fn report_of(
             .first()
             .map(|s| ms(s.output.solve_time))
             .unwrap_or(f64::NAN),
+        cold_iterations: out.steps.first().map_or(0, |s| s.output.iterations),
+        cold_templated: out.steps.first().is_some_and(|s| s.output.templated),
         max_server_time_ms: out
             .steps
             .iter()
@@ -417,6 +428,7 @@ pub fn bench(
     names: &[String],
     modes: &[MpcMode],
     limits: RunLimits,
+    templates: bool,
     json: bool,
 ) -> Result<(), CliError> {
     let scenarios = select_scenarios(&config, names)?;
@@ -428,6 +440,7 @@ pub fn bench(
     };
     let mut reports = Vec::new();
     let mut cold = Latencies::new();
+    let (mut cold_rollout, mut cold_template) = (Latencies::new(), Latencies::new());
     for &mode in &modes {
         let mut config = config.clone();
         config.mpc.mode = mode;
@@ -437,6 +450,7 @@ pub fn bench(
             .map_err(|e| CliError::Input(format!("--mode {}: {e}", mode_name(mode))))?;
         let mut controller =
             Controller::new(config.clone()).map_err(|e| CliError::Runtime(e.to_string()))?;
+        controller.use_templates(templates);
         for row in rows {
             for (index, scenario) in scenarios.iter().enumerate() {
                 if !json {
@@ -459,12 +473,20 @@ pub fn bench(
                     config.robot.v_max,
                 );
                 cold.record_ms(report.cold_solve_ms);
+                if report.cold_templated {
+                    cold_template.record_ms(report.cold_solve_ms);
+                } else {
+                    cold_rollout.record_ms(report.cold_solve_ms);
+                }
                 reports.push(report);
             }
         }
     }
+    let median = |l: &Latencies| (l.count() > 0).then(|| l.quantile_ms(0.5));
     let report = BenchReport {
         cold_solve_ms: cold.quantile_ms(0.5),
+        cold_rollout_ms: median(&cold_rollout),
+        cold_template_ms: median(&cold_template),
         scenarios: reports,
         horizon: config.mpc.horizon,
         hessian: config.mpc.hessian,
@@ -523,9 +545,13 @@ pub fn bench(
             r.box_travel_m
         );
     }
+    let part =
+        |m: Option<f64>, n: u64| m.map_or("none".to_string(), |m| format!("{m:.2} ms ({n})"));
     println!(
-        "cold first step (median over scenarios): {:.2} ms",
-        report.cold_solve_ms
+        "cold first step (median over scenarios): {:.2} ms; from a rollout {}, from a template {}",
+        report.cold_solve_ms,
+        part(report.cold_rollout_ms, cold_rollout.count()),
+        part(report.cold_template_ms, cold_template.count()),
     );
     Ok(())
 }

@@ -30,7 +30,7 @@
 
 use std::time::{Duration, Instant};
 
-use std::sync::Arc;
+use std::sync::{Arc, Mutex, MutexGuard};
 
 use freepush_config::{BoxPath, PathFinish, PathStatus, PathTracker};
 use freepush_ipopt::{
@@ -41,6 +41,7 @@ use freepush_model::{Control, State, NU, NX};
 
 use crate::config::{Config, HessianStrategy};
 use crate::ocp::{u_index, x_index, PushProblem, Reference, BLOCK};
+use crate::template::{Key, Templates};
 
 /// The robot has "stopped short" when its plan moves the object less than
 /// this over the whole horizon while the object is farther than
@@ -174,6 +175,9 @@ pub struct StepOutput {
     /// Whether the observed box came no closer to the goal over the last
     /// second although it is short of it.
     pub stalled: bool,
+    /// Whether this step had no warm start and began from a template of an
+    /// earlier cold start ([`crate::template`]) instead of a rollout.
+    pub templated: bool,
     /// Wall-clock time spent in the solver.
     pub solve_time: Duration,
     /// Whether the deadline cut this step's solves before any produced a
@@ -219,6 +223,9 @@ pub struct Controller {
     route_goal: Option<[f64; 3]>,
     /// How the pose goal `route_goal` is planned.
     route: Route,
+    /// Converged cold starts, the start of later ones towards similar goals;
+    /// shared by the controllers of one configuration in a worker.
+    templates: Arc<Mutex<Templates>>,
 }
 
 /// How a pose goal is planned when routes are on
@@ -289,6 +296,7 @@ impl Controller {
             path: None,
             route_goal: None,
             route: Route::Unplanned,
+            templates: Arc::default(),
         })
     }
 
@@ -320,6 +328,30 @@ impl Controller {
 
     pub fn config(&self) -> &Config {
         &self.config
+    }
+
+    /// Whether cold starts may begin from templates of earlier ones
+    /// ([`crate::template`]; on by default). Off forgets them.
+    pub fn use_templates(&mut self, on: bool) {
+        self.templates().set_enabled(on);
+    }
+
+    /// The templates this controller keeps and uses, to share with others
+    /// of the same configuration ([`Controller::share_templates`]).
+    pub fn templates_handle(&self) -> Arc<Mutex<Templates>> {
+        self.templates.clone()
+    }
+
+    /// Keeps and uses `templates` from now on (those of a controller of the
+    /// same configuration: a template is a solution of its OCP).
+    pub fn share_templates(&mut self, templates: Arc<Mutex<Templates>>) {
+        self.templates = templates;
+    }
+
+    fn templates(&self) -> MutexGuard<'_, Templates> {
+        // Templates are only a start: a panic that left them half-updated
+        // leaves nothing that a solve would not repair.
+        self.templates.lock().unwrap_or_else(|e| e.into_inner())
     }
 
     /// Changes the per-step wall-clock deadline, ms (must be > 0).
@@ -389,7 +421,7 @@ impl Controller {
         self.use_problem(false)?;
         let object = self.solver.problem().model().object_pose(state);
         let distance = (goal[0] - object[0]).hypot(goal[1] - object[1]);
-        self.solve_step(state, goal, distance, true)
+        self.solve_step(state, goal, distance, true, Some(goal))
     }
 
     /// One control step along the path of [`Controller::set_path`] (an
@@ -405,7 +437,7 @@ impl Controller {
         let object = self.solver.problem().model().object_pose(state);
         let status = tracker.observe(&path, [object[0], object[1]]);
         let weight = self.config.mpc.path_weight;
-        let mut out = self.track(state, &path, status, weight)?;
+        let mut out = self.track(state, &path, status, weight, None)?;
         out.path = Some(status);
         Ok(out)
     }
@@ -464,17 +496,19 @@ impl Controller {
             return Ok(None);
         }
         let weight = self.config.mpc.route_weight;
-        self.track(state, &route, status, weight).map(Some)
+        self.track(state, &route, status, weight, Some(goal))
+            .map(Some)
     }
 
     /// The tracking step of a path or a route, the box at `status` on it,
-    /// `weight` the weight across it.
+    /// `weight` the weight across it; `pose_goal` the goal of a route.
     fn track(
         &mut self,
         state: &State,
         path: &BoxPath,
         status: PathStatus,
         weight: f64,
+        pose_goal: Option<[f64; 3]>,
     ) -> Result<StepOutput, ControllerError> {
         self.use_problem(true)?;
         let (n, dt) = (self.config.mpc.horizon, self.config.mpc.dt);
@@ -524,19 +558,21 @@ impl Controller {
         // Stalling is judged on what is left of the path, not on the
         // distance to a reference that moves with the box.
         let left = status.remaining + status.lateral_error;
-        self.solve_step(state, goal, left, false)
+        self.solve_step(state, goal, left, false, pose_goal)
     }
 
     /// The step of a pose goal or a path: `stall_distance` is what the
     /// box's progress is judged on; `reset_on_goal_change` restarts cold
     /// when the goal moves (the pose goal's rule; a path's reference moves
-    /// on every step).
+    /// on every step); `pose_goal`, the goal of a pose-goal step (a route's
+    /// too), keys its cold-start templates (a path has none).
     fn solve_step(
         &mut self,
         state: &State,
         goal: [f64; 3],
         stall_distance: f64,
         reset_on_goal_change: bool,
+        pose_goal: Option<[f64; 3]>,
     ) -> Result<StepOutput, ControllerError> {
         let started = Instant::now();
         // The solver stops at the deadline only at its next iteration, and
@@ -561,11 +597,30 @@ impl Controller {
         }
         let mut attempts = Attempts::default();
 
+        let tracking = self.solver.problem().is_tracking();
+        let key = pose_goal.map(|g| Key::new(tracking, &x0, g));
+        let cold = self.warm_source.is_none();
+        let mut templated = false;
         if let Some(source) = &self.warm_source {
             let steps = 1 + std::mem::take(&mut self.skipped);
             shift_solution(self.solver.problem(), source, &mut self.warm, steps);
             let report = self.solver.solve(Start::Warm(&self.warm), Some(deadline))?;
             attempts.record(&report, self.solver.solution());
+        } else if let Some(key) = &key {
+            let horizon = self.solver.problem().horizon();
+            let found = self
+                .templates
+                .lock()
+                .unwrap_or_else(|e| e.into_inner())
+                .start_for(key, horizon, &mut self.warm);
+            if found {
+                templated = true;
+                // Half the budget at most: a template that turns out a poor
+                // start leaves the rollouts time for theirs.
+                let half = started + deadline.saturating_duration_since(started) / 2;
+                let report = self.solver.solve(Start::Warm(&self.warm), Some(half))?;
+                attempts.record(&report, self.solver.solution());
+            }
         }
         // Restart from rolled-out guesses when there is no usable warm
         // solution, or when it parks the robot short of the goal.
@@ -616,6 +671,7 @@ impl Controller {
             solves: attempts.solves,
             restarted: restart,
             stalled,
+            templated,
             solve_time,
             // A miss is a step whose command could not come from a fresh plan
             // because the deadline cut its solves.
@@ -635,6 +691,13 @@ impl Controller {
             out.status = report.status;
             out.cost = report.objective;
             out.plan = plan.clone();
+            // A converged cold start that moves the box is a template for
+            // later ones (a stuck plan would teach them to stay put).
+            if let (true, Some(key)) = (cold && report.status == Status::Converged, key) {
+                if !self.is_stuck(&solution.x) {
+                    self.templates().insert(key, &solution);
+                }
+            }
             self.warm_source = Some(solution);
             self.fallback = Some(Fallback { plan, age: 0 });
         } else {
@@ -660,6 +723,7 @@ impl Controller {
             solves: 0,
             restarted: false,
             stalled: false,
+            templated: false,
             solve_time: Duration::ZERO,
             deadline_missed: true,
             cost: f64::NAN,

@@ -8,6 +8,7 @@ pub mod controller;
 pub mod error;
 pub mod ocp;
 pub mod sim;
+pub mod template;
 
 pub use config::{Config, HessianStrategy, MpcSettings};
 pub use controller::{Command, CommandSource, Controller, ControllerError, Plan, StepOutput};

@@ -62,6 +62,10 @@ enum Command {
         /// Simulated time after which a scenario counts as not reached, s.
         #[arg(long, default_value_t = freepush_server::sim::RunLimits::default().time_limit)]
         time_limit: f64,
+        /// Start every cold step from a rollout, never from a template of
+        /// an earlier scenario's cold start (the controller's default).
+        #[arg(long)]
+        no_templates: bool,
     },
     /// One closed-loop push in-process, with progress and the outcome.
     Demo {
@@ -102,6 +106,7 @@ fn run(cli: Cli) -> Result<bool, CliError> {
             modes,
             goal_tolerance,
             time_limit,
+            no_templates,
         }) => {
             let plants = if plants.is_empty() {
                 PlantKind::ALL.to_vec()
@@ -129,6 +134,7 @@ fn run(cli: Cli) -> Result<bool, CliError> {
                     tolerance: goal_tolerance,
                     time_limit,
                 },
+                !no_templates,
                 json,
             )
             .map(|()| true)

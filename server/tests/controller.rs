@@ -148,3 +148,40 @@ fn a_moved_goal_restarts_from_fresh_guesses() {
     assert!(!out.restarted);
     assert_eq!(out.solves, 1);
 }
+
+#[test]
+fn a_cold_start_towards_a_goal_seen_before_begins_from_its_template() {
+    let mut ctl = Controller::new(config()).unwrap();
+    let first = ctl.step(&START, GOAL).unwrap();
+    assert_eq!(first.status, Status::Converged);
+    assert!(first.restarted && !first.templated);
+    ctl.reset();
+    // The same push seen from a robot 2 m away, turned by 90°.
+    let quarter = std::f64::consts::FRAC_PI_2;
+    let mut start = START;
+    start[..3].copy_from_slice(&[2.0, 1.0, quarter]);
+    let moved = |p: [f64; 3]| [2.0 - p[1], 1.0 + p[0], p[2] + quarter];
+    let again = ctl.step(&start, moved(GOAL)).unwrap();
+    assert!(again.templated, "a template for the same relative goal");
+    assert!(
+        again.iterations * 3 <= first.iterations,
+        "templated {} vs rollout {} iterations",
+        again.iterations,
+        first.iterations
+    );
+    // It is the same plan, moved.
+    let (a, b) = (
+        first.plan.object.last().unwrap(),
+        again.plan.object.last().unwrap(),
+    );
+    let expected = moved(*a);
+    assert!(
+        (b[0] - expected[0]).hypot(b[1] - expected[1]) < 1e-3,
+        "{b:?} vs {expected:?}"
+    );
+    // With templates off the cold start is a rollout again.
+    ctl.use_templates(false);
+    ctl.reset();
+    let off = ctl.step(&start, moved(GOAL)).unwrap();
+    assert!(!off.templated && off.restarted);
+}

@@ -9,6 +9,7 @@
 use std::collections::HashMap;
 use std::io::{BufReader, BufWriter, Write};
 use std::panic::{catch_unwind, AssertUnwindSafe};
+use std::sync::{Arc, Mutex};
 use std::time::Instant;
 
 use prost::Message;
@@ -16,6 +17,7 @@ use prost::Message;
 use super::protocol::{self as wire, request, response, FailureKind};
 use crate::cli::CliError;
 use crate::controller::{Controller, StepOutput};
+use crate::template::Templates;
 use crate::Config;
 
 use super::convert;
@@ -25,6 +27,20 @@ pub const WORKER_INDEX_ENV: &str = "FREEPUSH_WORKER_INDEX";
 
 struct Worker {
     sessions: HashMap<u64, Controller>,
+    /// Cold-start templates per configuration, shared by its sessions
+    /// (the most recently opened configuration last).
+    templates: Vec<(Config, Arc<Mutex<Templates>>)>,
+}
+
+/// Configurations whose templates a worker keeps (about 1 MB each at most).
+const TEMPLATE_CONFIGS: usize = 8;
+
+/// The configuration as far as its OCP's solutions go: the deadline
+/// changes when a solve stops, not what it converges to.
+fn solution_config(config: &Config) -> Config {
+    let mut c = config.clone();
+    c.mpc.deadline_ms = 0.0;
+    c
 }
 
 fn failure(kind: FailureKind, message: impl Into<String>) -> wire::Failure {
@@ -101,12 +117,22 @@ impl Worker {
 
     fn open(&mut self, o: wire::Open) -> Result<response::Body, wire::Failure> {
         let config = parse_config(&o.config)?;
-        let controller = Controller::new(config).map_err(|e| {
+        let key = solution_config(&config);
+        let mut controller = Controller::new(config).map_err(|e| {
             failure(
                 FailureKind::Internal,
                 format!("creating the controller: {e}"),
             )
         })?;
+        let shared = match self.templates.iter().position(|(c, _)| *c == key) {
+            Some(i) => self.templates.remove(i).1,
+            None => controller.templates_handle(),
+        };
+        controller.share_templates(shared.clone());
+        if self.templates.len() == TEMPLATE_CONFIGS {
+            self.templates.remove(0);
+        }
+        self.templates.push((key, shared));
         self.sessions.insert(o.session, controller);
         Ok(response::Body::Opened(wire::Opened {
             pid: std::process::id(),
@@ -248,6 +274,7 @@ pub fn worker_main() -> Result<(), CliError> {
     let mut input = BufReader::new(std::io::stdin().lock());
     let mut worker = Worker {
         sessions: HashMap::new(),
+        templates: Vec::new(),
     };
     tracing::debug!(worker = %index, pid = std::process::id(), "solver worker started");
     loop {

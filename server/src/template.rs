@@ -1,0 +1,269 @@
+//! Cold-start templates (issue 9): converged plans of earlier cold starts,
+//! kept in the frame of the robot they started from, so that a later cold
+//! start towards a similar goal, seen from the robot, begins from one
+//! (moved to the robot's pose) instead of a rolled-out guess.
+//!
+//! The OCP is invariant under a rigid motion of the plane: moving every
+//! planned robot pose by the motion that takes the template's start pose
+//! to the new one, and rotating the multipliers of the position rows of
+//! the dynamics the same way, gives the solution of the moved problem. So
+//! a template for the same goal relative to the robot, from the same
+//! contact and velocities, is already optimal, and a near one is a warm
+//! start of a few iterations where a rollout needs a dozen or more
+//! (BENCHMARKS.md section 6).
+
+use freepush_ipopt::Solution;
+use freepush_model::state::ix;
+use freepush_model::{State, NX};
+
+use crate::ocp::x_index;
+
+/// Templates kept per controller; the oldest goes first.
+const CAPACITY: usize = 64;
+
+/// How far a template may be from the start it is used for: goal position
+/// in the robot's frame, m; goal heading, rad; and the robot-relative
+/// state `[v, ω, φ, d, φ̇, ḋ]` in SI units. A template for a goal 0.39 m
+/// away (15° at 1.5 m) still started the physics plant's cold step in 4
+/// iterations against 13 from a rollout (BENCHMARKS.md section 6).
+const GOAL_POSITION_TOL: f64 = 0.4;
+const GOAL_HEADING_TOL: f64 = 0.6;
+const STATE_TOL: [f64; 6] = [0.1, 0.2, 0.2, 0.06, 0.2, 0.1];
+/// A new template replaces an old one this close (in units of the
+/// tolerances), so that the kept ones spread over the goals seen.
+const SAME: f64 = 0.25;
+
+/// The robot-relative part of a state, the part a rigid motion keeps.
+const RELATIVE: [usize; 6] = [ix::V, ix::OMEGA, ix::PHI, ix::D, ix::PHI_DOT, ix::D_DOT];
+
+/// Where a cold start begins: the robot's pose, its relative state and the
+/// goal in its frame.
+#[derive(Debug, Clone, Copy)]
+pub struct Key {
+    tracking: bool,
+    pose: [f64; 3],
+    goal: [f64; 3],
+    state: [f64; 6],
+}
+
+impl Key {
+    /// The key of a solve from `x0` towards the pose goal `goal` (world
+    /// frame), of the tracking problem or the terminal-cost one.
+    pub fn new(tracking: bool, x0: &State, goal: [f64; 3]) -> Self {
+        let pose = [x0[ix::X], x0[ix::Y], x0[ix::THETA]];
+        let (s, c) = pose[2].sin_cos();
+        let (dx, dy) = (goal[0] - pose[0], goal[1] - pose[1]);
+        Self {
+            tracking,
+            pose,
+            goal: [
+                c * dx + s * dy,
+                -s * dx + c * dy,
+                freepush_model::contact::wrap_angle(goal[2] - pose[2]),
+            ],
+            state: RELATIVE.map(|i| x0[i]),
+        }
+    }
+
+    /// Distance to `other` in units of the tolerances (≤ 1: close enough),
+    /// or `None` for the other problem.
+    fn distance(&self, other: &Key) -> Option<f64> {
+        if self.tracking != other.tracking {
+            return None;
+        }
+        let position = (self.goal[0] - other.goal[0]).hypot(self.goal[1] - other.goal[1]);
+        let heading = freepush_model::contact::wrap_angle(self.goal[2] - other.goal[2]).abs();
+        let state = self
+            .state
+            .iter()
+            .zip(&other.state)
+            .zip(&STATE_TOL)
+            .map(|((a, b), tol)| (a - b).abs() / tol)
+            .fold(0.0, f64::max);
+        Some(
+            (position / GOAL_POSITION_TOL)
+                .max(heading / GOAL_HEADING_TOL)
+                .max(state),
+        )
+    }
+}
+
+/// The templates of one controller (one OCP configuration).
+#[derive(Debug)]
+pub struct Templates {
+    entries: std::collections::VecDeque<(Key, Solution)>,
+    enabled: bool,
+}
+
+impl Default for Templates {
+    fn default() -> Self {
+        Self {
+            entries: Default::default(),
+            enabled: true,
+        }
+    }
+}
+
+impl Templates {
+    /// Turns templates off (none kept, none used) or on.
+    pub fn set_enabled(&mut self, on: bool) {
+        self.enabled = on;
+        if !on {
+            self.entries.clear();
+        }
+    }
+
+    pub fn len(&self) -> usize {
+        self.entries.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.entries.is_empty()
+    }
+
+    pub fn clear(&mut self) {
+        self.entries.clear();
+    }
+
+    /// Keeps `solution` as the template of `key`, in place of one that is
+    /// very close to it.
+    pub fn insert(&mut self, key: Key, solution: &Solution) {
+        if !self.enabled {
+            return;
+        }
+        if let Some(i) = self.nearest(&key, SAME) {
+            self.entries.remove(i);
+        }
+        if self.entries.len() == CAPACITY {
+            self.entries.pop_front();
+        }
+        self.entries.push_back((key, solution.clone()));
+    }
+
+    /// The entry closest to `key` within `within` tolerances.
+    fn nearest(&self, key: &Key, within: f64) -> Option<usize> {
+        self.entries
+            .iter()
+            .enumerate()
+            .filter_map(|(i, (k, _))| key.distance(k).map(|d| (i, d)))
+            .filter(|&(_, d)| d <= within)
+            .min_by(|a, b| a.1.total_cmp(&b.1))
+            .map(|(i, _)| i)
+    }
+
+    /// The template closest to `key`, moved to its pose, into `out`;
+    /// whether there was one. `horizon` is the OCP's.
+    pub fn start_for(&self, key: &Key, horizon: usize, out: &mut Solution) -> bool {
+        let Some(i) = self.nearest(key, 1.0) else {
+            return false;
+        };
+        let (from, solution) = &self.entries[i];
+        out.clone_from(solution);
+        move_solution(out, from.pose, key.pose, horizon);
+        true
+    }
+}
+
+/// Moves a solution planned from the robot pose `from` to one planned
+/// from `to`: planned poses by the rigid motion between the two, the
+/// multipliers of the position rows of the dynamics rotated with them
+/// (the other rows, and the bounds, are invariant).
+fn move_solution(solution: &mut Solution, from: [f64; 3], to: [f64; 3], horizon: usize) {
+    let turn = to[2] - from[2];
+    let (s, c) = turn.sin_cos();
+    let rotate = |a: f64, b: f64| (c * a - s * b, s * a + c * b);
+    for k in 1..=horizon {
+        let i = x_index(k);
+        let x = &mut solution.x;
+        let (dx, dy) = rotate(x[i + ix::X] - from[0], x[i + ix::Y] - from[1]);
+        x[i + ix::X] = to[0] + dx;
+        x[i + ix::Y] = to[1] + dy;
+        x[i + ix::THETA] += turn;
+    }
+    for k in 0..horizon {
+        let j = NX * k;
+        let l = &mut solution.lambda;
+        (l[j + ix::X], l[j + ix::Y]) = rotate(l[j + ix::X], l[j + ix::Y]);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn state(pose: [f64; 3], phi: f64) -> State {
+        let mut x = [0.0; NX];
+        x[ix::X] = pose[0];
+        x[ix::Y] = pose[1];
+        x[ix::THETA] = pose[2];
+        x[ix::PHI] = phi;
+        x
+    }
+
+    #[test]
+    fn a_goal_seen_alike_from_another_pose_finds_the_template() {
+        let mut t = Templates::default();
+        let key = Key::new(false, &state([0.0, 0.0, 0.0], 0.0), [1.5, 0.5, 0.3]);
+        t.insert(key, &Solution::default());
+        // The same goal relative to a robot moved and turned by 90°.
+        let quarter = std::f64::consts::FRAC_PI_2;
+        let moved = Key::new(
+            true,
+            &state([2.0, 1.0, quarter], 0.0),
+            [1.5, 2.5, 0.3 + quarter],
+        );
+        assert!(t.nearest(&moved, 1.0).is_none(), "the other problem");
+        let moved = Key::new(
+            false,
+            &state([2.0, 1.0, quarter], 0.0),
+            [1.5, 2.5, 0.3 + quarter],
+        );
+        assert_eq!(t.nearest(&moved, 1.0), Some(0));
+        // Another contact angle, or a goal 0.5 m away, is not close.
+        let phi = Key::new(false, &state([0.0, 0.0, 0.0], 0.3), [1.5, 0.5, 0.3]);
+        assert!(t.nearest(&phi, 1.0).is_none());
+        let far = Key::new(false, &state([0.0, 0.0, 0.0], 0.0), [1.5, 1.0, 0.3]);
+        assert!(t.nearest(&far, 1.0).is_none());
+        // One 0.2 m away is kept beside it; a very near one replaces it.
+        let beside = Key::new(false, &state([0.0, 0.0, 0.0], 0.0), [1.5, 0.7, 0.3]);
+        t.insert(beside, &Solution::default());
+        assert_eq!(t.len(), 2);
+        let same = Key::new(false, &state([0.0, 0.0, 0.0], 0.0), [1.52, 0.5, 0.3]);
+        t.insert(same, &Solution::default());
+        assert_eq!(t.len(), 2);
+    }
+
+    #[test]
+    fn moving_a_solution_moves_its_poses_and_turns_the_position_multipliers() {
+        let n = 2;
+        let len = x_index(n) + NX;
+        let mut sol = Solution {
+            x: vec![0.0; len],
+            lambda: vec![0.0; NX * n],
+            z_lower: vec![0.0; len],
+            z_upper: vec![0.0; len],
+        };
+        let i = x_index(1);
+        sol.x[i + ix::X] = 1.0;
+        sol.x[i + ix::Y] = 0.0;
+        sol.x[i + ix::THETA] = 0.1;
+        sol.x[i + ix::V] = 0.2;
+        sol.lambda[ix::X] = 3.0;
+        sol.lambda[ix::PHI] = 4.0;
+        move_solution(
+            &mut sol,
+            [0.0, 0.0, 0.0],
+            [5.0, 5.0, std::f64::consts::FRAC_PI_2],
+            n,
+        );
+        let close = |a: f64, b: f64| (a - b).abs() < 1e-12;
+        assert!(close(sol.x[i + ix::X], 5.0) && close(sol.x[i + ix::Y], 6.0));
+        assert!(close(
+            sol.x[i + ix::THETA],
+            0.1 + std::f64::consts::FRAC_PI_2
+        ));
+        assert!(close(sol.x[i + ix::V], 0.2));
+        assert!(close(sol.lambda[ix::X], 0.0) && close(sol.lambda[ix::Y], 3.0));
+        assert!(close(sol.lambda[ix::PHI], 4.0));
+    }
+}
