@@ -130,6 +130,10 @@ impl MpcBuilder {
         route_radius: f64,
         /// Pose goals with a route: its tracking weight
         route_weight: f64,
+        /// Pose goals with a route: length of its finish, m (0: none)
+        route_finish_length: f64,
+        /// Pose goals with a route: how much heavier its weights are over the finish
+        route_finish_factor: f64,
         /// Stable mode: contact friction bounding the curvature
         stable_contact_mu: f64,
     }

@@ -542,9 +542,23 @@ impl Controller {
                 }
             }
         };
+        // A route's finish: heavier weights over its last metres, so the
+        // box closes its lateral offset before it passes the goal.
+        let finish_from = match pose_goal {
+            Some(_) if self.config.mpc.route_finish_length > 0.0 => {
+                length - self.config.mpc.route_finish_length
+            }
+            _ => f64::INFINITY,
+        };
+        let finish_factor = self.config.mpc.route_finish_factor;
         let refs = self.solver.problem_mut().references_mut();
         for (i, r) in refs.iter_mut().enumerate() {
-            *r = reference(status.progress + path.speed() * dt * (i + 1) as f64);
+            let s = status.progress + path.speed() * dt * (i + 1) as f64;
+            *r = reference(s);
+            if s > finish_from {
+                r.lateral_weight *= finish_factor;
+                r.lag_weight *= finish_factor;
+            }
         }
         // The terminal goal: the last reference, or the end of a path that
         // holds it once the horizon reaches past it.

@@ -182,6 +182,16 @@ pub fn config_from_proto(
         set(&mut mpc.route_speed, "mpc.route_speed", m.route_speed)?;
         set(&mut mpc.route_radius, "mpc.route_radius", m.route_radius)?;
         set(&mut mpc.route_weight, "mpc.route_weight", m.route_weight)?;
+        set(
+            &mut mpc.route_finish_length,
+            "mpc.route_finish_length",
+            m.route_finish_length,
+        )?;
+        set(
+            &mut mpc.route_finish_factor,
+            "mpc.route_finish_factor",
+            m.route_finish_factor,
+        )?;
         mpc.min_push_force = opt_finite("mpc.min_push_force", m.min_push_force)?;
         if let Some(it) = m.max_iter {
             mpc.max_iter = it;
@@ -259,6 +269,8 @@ pub fn config_to_proto(c: &Config) -> pb::Config {
             route_speed: Some(m.route_speed),
             route_radius: Some(m.route_radius),
             route_weight: Some(m.route_weight),
+            route_finish_length: Some(m.route_finish_length),
+            route_finish_factor: Some(m.route_finish_factor),
             mode: match m.mode {
                 MpcMode::Free => pb::MpcMode::Free,
                 MpcMode::Stable => pb::MpcMode::Stable,
@@ -755,6 +767,8 @@ mod tests {
                 route_speed: Some(0.3),
                 route_radius: Some(0.8),
                 route_weight: Some(0.7),
+                route_finish_length: Some(0.5),
+                route_finish_factor: Some(2.0),
                 // Stable mode refuses min_push_force: its mapping has its own test.
                 mode: pb::MpcMode::Free as i32,
                 stable_contact_mu: Some(0.4),
@@ -796,6 +810,7 @@ mod tests {
             (m.route_speed, m.route_radius, m.route_weight),
             (0.3, 0.8, 0.7)
         );
+        assert_eq!((m.route_finish_length, m.route_finish_factor), (0.5, 2.0));
         assert_eq!(m.mode, MpcMode::Free);
         assert_eq!(m.stable_contact_mu, 0.4);
     }
@@ -966,6 +981,20 @@ mod tests {
                     ..Default::default()
                 })),
                 "config.mpc.route_weight",
+            ),
+            (
+                session(mpc(pb::MpcSettings {
+                    route_finish_length: Some(-0.1),
+                    ..Default::default()
+                })),
+                "config.mpc.route_finish_length",
+            ),
+            (
+                session(mpc(pb::MpcSettings {
+                    route_finish_factor: Some(0.5),
+                    ..Default::default()
+                })),
+                "config.mpc.route_finish_factor",
             ),
             (
                 session(mpc(pb::MpcSettings {

@@ -119,6 +119,16 @@ pub struct MpcSettings {
     /// for paths (the error along the route weighs `path_lag_fraction` of
     /// it). Default 0.3. Range [0, 10⁶].
     pub route_weight: f64,
+    /// Pose goals with a route: over its last this many metres the route's
+    /// weights are `route_finish_factor` times as large, so the box closes
+    /// its last centimetres of lateral offset before it passes the goal
+    /// instead of passing beside it. 0 turns the finish off. Default 0.25:
+    /// on the physics plant it made 0.03 m reachable (BENCHMARKS.md section
+    /// 4, "A finish for routes"). Range [0, 100].
+    pub route_finish_length: f64,
+    /// Pose goals with a route: how much heavier the route's weights are
+    /// over its finish (`route_finish_length`). Default 3. Range [1, 1000].
+    pub route_finish_factor: f64,
     /// Free pushing (default) or the stable-pushing baseline, which holds
     /// φ and d at their measured values and bounds the curvature as the
     /// contact friction allows (see `stable_contact_mu`).
@@ -151,6 +161,8 @@ impl Default for MpcSettings {
             route_speed: 0.2,
             route_radius: 0.6,
             route_weight: 0.3,
+            route_finish_length: 0.25,
+            route_finish_factor: 3.0,
             mode: MpcMode::default(),
             stable_contact_mu: 0.1,
         }
@@ -207,6 +219,18 @@ impl MpcSettings {
         check_range("mpc.route_speed", self.route_speed, 0.0, 5.0)?;
         check_range("mpc.route_radius", self.route_radius, 0.05, 100.0)?;
         check_range("mpc.route_weight", self.route_weight, 0.0, 1e6)?;
+        check_range(
+            "mpc.route_finish_length",
+            self.route_finish_length,
+            0.0,
+            100.0,
+        )?;
+        check_range(
+            "mpc.route_finish_factor",
+            self.route_finish_factor,
+            1.0,
+            1000.0,
+        )?;
         check_range("mpc.stable_contact_mu", self.stable_contact_mu, 0.0, 2.0)
     }
 

@@ -152,6 +152,7 @@ fn mpc() -> impl Strategy<Value = pb::MpcSettings> {
             field(),
         ),
         (field(), field(), field(), enum_number(), field()),
+        (field(), field()),
     )
         .prop_map(
             |(
@@ -167,6 +168,7 @@ fn mpc() -> impl Strategy<Value = pb::MpcSettings> {
                 ),
                 (phi_max_deg, d_margin, min_push_force, deadline_ms, max_iter, hessian, tol),
                 (route_speed, route_radius, route_weight, mode, stable_contact_mu),
+                (route_finish_length, route_finish_factor),
             )| pb::MpcSettings {
                 horizon,
                 dt,
@@ -186,6 +188,8 @@ fn mpc() -> impl Strategy<Value = pb::MpcSettings> {
                 route_speed,
                 route_radius,
                 route_weight,
+                route_finish_length,
+                route_finish_factor,
                 mode,
                 stable_contact_mu,
             },
