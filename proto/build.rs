@@ -5,7 +5,13 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     // JSON stays unset, exactly as on the wire, so the one merge over the
     // defaults (`freepush-config`) serves both.
     let mut builder = tonic_prost_build::configure();
-    for message in ["Config", "RobotParams", "ObjectParams", "MpcSettings"] {
+    for message in [
+        "Config",
+        "RobotParams",
+        "ObjectParams",
+        "MpcSettings",
+        "AdaptationSettings",
+    ] {
         builder = builder.type_attribute(
             format!(".freepush.v1.{message}"),
             "#[derive(serde::Serialize, serde::Deserialize)] #[serde(default, deny_unknown_fields)]",

@@ -8,7 +8,7 @@ use freepush_model::{Control, FrictionModel, Observation, ParamError, State, NU,
 use freepush_proto::v1 as pb;
 
 use crate::path::{BoxPath, PathFinish, DEFAULT_PATH_SPEED};
-use crate::{Config, HessianStrategy, MpcMode, MpcSettings, SessionSettings};
+use crate::{AdaptationSettings, Config, HessianStrategy, MpcMode, MpcSettings, SessionSettings};
 
 /// Largest magnitude accepted for poses, states, goals and controls. Far
 /// beyond anything physical (1000 km, 10⁶ m/s), it keeps the integrator and
@@ -204,8 +204,47 @@ pub fn config_from_proto(
             m.stable_contact_mu,
         )?;
     }
+    if let Some(a) = c.and_then(|c| c.adaptation.as_ref()) {
+        config.adaptation = adaptation_from_proto(a)?;
+    }
     config.validate()?;
     Ok(config)
+}
+
+/// The set fields of `a` over the defaults, checked.
+fn adaptation_from_proto(a: &pb::AdaptationSettings) -> Result<AdaptationSettings, ParamError> {
+    let mut s = AdaptationSettings::default();
+    if let Some(on) = a.enabled {
+        s.enabled = on;
+    }
+    for (slot, given) in [
+        (&mut s.window, a.window),
+        (&mut s.min_samples, a.min_samples),
+        (&mut s.segment, a.segment),
+    ] {
+        if let Some(n) = given {
+            *slot = n as usize;
+        }
+    }
+    set(&mut s.min_speed, "adaptation.min_speed", a.min_speed)?;
+    set(&mut s.min_scale, "adaptation.min_scale", a.min_scale)?;
+    set(&mut s.max_scale, "adaptation.max_scale", a.max_scale)?;
+    set(&mut s.noise_m, "adaptation.noise_m", a.noise_m)?;
+    set(
+        &mut s.prior_fraction,
+        "adaptation.prior_fraction",
+        a.prior_fraction,
+    )?;
+    s.validate()?;
+    Ok(s)
+}
+
+impl TryFrom<&pb::AdaptationSettings> for AdaptationSettings {
+    type Error = ParamError;
+    /// Field names in errors are relative to `Config` (`adaptation.window`).
+    fn try_from(a: &pb::AdaptationSettings) -> Result<Self, ParamError> {
+        adaptation_from_proto(a)
+    }
 }
 
 fn unknown_enum(field: &str, value: i32) -> ParamError {
@@ -265,6 +304,22 @@ pub fn config_to_proto(c: &Config) -> pb::Config {
             } as i32,
             stable_contact_mu: Some(m.stable_contact_mu),
         }),
+        adaptation: Some(adaptation_to_proto(&c.adaptation)),
+    }
+}
+
+/// The complete message of checked adaptation settings.
+pub fn adaptation_to_proto(a: &AdaptationSettings) -> pb::AdaptationSettings {
+    pb::AdaptationSettings {
+        enabled: Some(a.enabled),
+        window: Some(a.window as u32),
+        min_samples: Some(a.min_samples as u32),
+        segment: Some(a.segment as u32),
+        min_speed: Some(a.min_speed),
+        min_scale: Some(a.min_scale),
+        max_scale: Some(a.max_scale),
+        noise_m: Some(a.noise_m),
+        prior_fraction: Some(a.prior_fraction),
     }
 }
 
@@ -759,8 +814,38 @@ mod tests {
                 mode: pb::MpcMode::Free as i32,
                 stable_contact_mu: Some(0.4),
             }),
+            adaptation: Some(pb::AdaptationSettings {
+                enabled: Some(true),
+                window: Some(30),
+                min_samples: Some(12),
+                segment: Some(3),
+                min_speed: Some(0.05),
+                min_scale: Some(0.7),
+                max_scale: Some(1.5),
+                noise_m: Some(0.01),
+                prior_fraction: Some(0.5),
+            }),
         };
         let got = config_from_proto(Some(&c), &ProtoDefaults::default()).unwrap();
+        assert_eq!(
+            got.adaptation,
+            AdaptationSettings {
+                enabled: true,
+                window: 30,
+                min_samples: 12,
+                segment: 3,
+                min_speed: 0.05,
+                min_scale: 0.7,
+                max_scale: 1.5,
+                noise_m: 0.01,
+                prior_fraction: 0.5,
+            }
+        );
+        assert_eq!(
+            config_to_proto(&got).adaptation,
+            c.adaptation,
+            "and back to the same message"
+        );
         let r = got.robot;
         assert_eq!(
             [r.radius, r.v_max, r.omega_max, r.a_max, r.xi_max],
@@ -798,6 +883,52 @@ mod tests {
         );
         assert_eq!(m.mode, MpcMode::Free);
         assert_eq!(m.stable_contact_mu, 0.4);
+    }
+
+    #[test]
+    fn adaptation_fields_default_when_unset_and_are_checked() {
+        let partial = pb::AdaptationSettings {
+            enabled: Some(true),
+            ..Default::default()
+        };
+        let got = AdaptationSettings::try_from(&partial).unwrap();
+        assert_eq!(
+            got,
+            AdaptationSettings {
+                enabled: true,
+                ..AdaptationSettings::default()
+            }
+        );
+        for (bad, field) in [
+            (
+                pb::AdaptationSettings {
+                    window: Some(1),
+                    ..Default::default()
+                },
+                "adaptation.window",
+            ),
+            (
+                pb::AdaptationSettings {
+                    window: Some(10),
+                    min_samples: Some(11),
+                    ..Default::default()
+                },
+                "adaptation.min_samples",
+            ),
+            (
+                pb::AdaptationSettings {
+                    max_scale: Some(f64::INFINITY),
+                    ..Default::default()
+                },
+                "adaptation.max_scale",
+            ),
+        ] {
+            let c = pb::Config {
+                adaptation: Some(bad),
+                ..Default::default()
+            };
+            assert_eq!(err_field(&session(c)), format!("config.{field}"));
+        }
     }
 
     #[test]

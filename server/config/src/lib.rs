@@ -11,10 +11,12 @@
 //! checks the result, and [`Config::to_proto`] gives the complete message
 //! back.
 
+pub mod adapt;
 pub mod convert;
 pub mod mpc;
 pub mod path;
 
+pub use adapt::AdaptationSettings;
 pub use convert::ProtoDefaults;
 pub use freepush_model::{FrictionModel, Model, ObjectParams, ParamError, RobotParams};
 pub use mpc::{HessianStrategy, MpcMode, MpcSettings};
@@ -23,7 +25,8 @@ pub use path::{BoxPath, PathFinish, PathStatus, PathTracker};
 use freepush_proto::v1 as pb;
 use serde::Serialize;
 
-/// Everything a controller needs: the robot, the box and the MPC settings.
+/// Everything a controller needs: the robot, the box, the MPC settings and
+/// the online friction adaptation.
 /// This is the configuration `C` of the JSON interface.
 ///
 /// It serialises (the effective configuration) but reads only through its
@@ -34,6 +37,7 @@ pub struct Config {
     pub robot: RobotParams,
     pub object: ObjectParams,
     pub mpc: MpcSettings,
+    pub adaptation: AdaptationSettings,
 }
 
 impl Config {
@@ -41,6 +45,7 @@ impl Config {
         self.robot.validate()?;
         self.object.validate()?;
         self.mpc.validate()?;
+        self.adaptation.validate()?;
         if self.mpc.d_margin >= self.object.width / 2.0 {
             return Err(ParamError::new(
                 "mpc.d_margin",
@@ -193,6 +198,9 @@ mod tests {
             (r#"{"robot": {"radius": 1e300}}"#, "robot.radius"),
             (r#"{"object": {"mu": -0.1}}"#, "object.mu"),
             (r#"{"object": {"mass": 1e-300}}"#, "object.mass"),
+            (r#"{"adaptation": {"window": 0}}"#, "adaptation.window"),
+            (r#"{"adaptation": {"enabled": 1}}"#, "adaptation.enabled"),
+            (r#"{"adaptation": {"windw": 3}}"#, "adaptation.windw"),
         ];
         for (json, field) in cases {
             let e = Config::from_json(json).unwrap_err();
@@ -209,6 +217,8 @@ mod tests {
         c.mpc.min_push_force = Some(0.5);
         c.object.friction_model = FrictionModel::Isotropic;
         c.object.inertia = Some(0.07);
+        c.adaptation.enabled = true;
+        c.adaptation.max_scale = 1.5;
         assert_eq!(Config::from_json(&c.to_json_pretty()).unwrap(), c);
         let d = Config::default();
         assert_eq!(Config::from_json(&d.to_json_pretty()).unwrap(), d);

@@ -192,6 +192,37 @@ fn mpc() -> impl Strategy<Value = pb::MpcSettings> {
         )
 }
 
+fn adaptation() -> impl Strategy<Value = pb::AdaptationSettings> {
+    (
+        proptest::option::of(any::<bool>()),
+        count(),
+        count(),
+        count(),
+        (field(), field(), field(), field(), field()),
+    )
+        .prop_map(
+            |(
+                enabled,
+                window,
+                min_samples,
+                segment,
+                (min_speed, min_scale, max_scale, noise_m, prior_fraction),
+            )| {
+                pb::AdaptationSettings {
+                    enabled,
+                    window,
+                    min_samples,
+                    segment,
+                    min_speed,
+                    min_scale,
+                    max_scale,
+                    noise_m,
+                    prior_fraction,
+                }
+            },
+        )
+}
+
 /// A path message: a few waypoints, any of them odd, any speed and finish.
 fn path() -> impl Strategy<Value = pb::Path> {
     (
@@ -222,8 +253,14 @@ fn proto_config() -> impl Strategy<Value = pb::Config> {
         proptest::option::of(robot()),
         proptest::option::of(object()),
         proptest::option::of(mpc()),
+        proptest::option::of(adaptation()),
     )
-        .prop_map(|(robot, object, mpc)| pb::Config { robot, object, mpc })
+        .prop_map(|(robot, object, mpc, adaptation)| pb::Config {
+            robot,
+            object,
+            mpc,
+            adaptation,
+        })
 }
 
 fn goal() -> impl Strategy<Value = pb::Goal> {
