@@ -4,6 +4,7 @@
 //! come from `freepush-config`, plants from `freepush-plant`.
 
 pub use freepush_config as config;
+pub mod adapt;
 pub mod controller;
 pub mod error;
 pub mod ocp;
