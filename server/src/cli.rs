@@ -230,6 +230,12 @@ pub struct ScenarioReport {
     pub lateral_max_m: Option<f64>,
     /// Arc length travelled by the true box, m.
     pub box_travel_m: f64,
+    /// The true box's floor friction μ_g (the controller's `object.mu` in
+    /// nominal rows, a draw within ±20 % of it in realistic ones).
+    pub plant_mu: f64,
+    /// With online friction adaptation on: the controller's estimate of
+    /// μ_g at the last step (null when off).
+    pub friction_mu_estimate: Option<f64>,
 }
 
 #[derive(Serialize)]
@@ -261,6 +267,7 @@ pub fn report_of(
     mode: MpcMode,
     distance: f64,
     v_max: f64,
+    plant_mu: f64,
 ) -> ScenarioReport {
     let mut warm = Latencies::new();
     let mut iters = Counts::default();
@@ -278,6 +285,8 @@ pub fn report_of(
         mode: mode_name(mode).into(),
         reached: out.reached,
         box_travel_m: out.box_travel(),
+        plant_mu,
+        friction_mu_estimate: out.steps.last().and_then(|s| s.output.friction_mu),
         final_error_m: out.final_error,
         sim_time_s: out.sim_time,
         time_ratio: out.sim_time / (distance / v_max),
@@ -377,12 +386,7 @@ impl Row {
         scenario: &Scenario,
         index: usize,
     ) -> Result<Box<dyn Plant>, CliError> {
-        let settings = if self.realistic {
-            PlantSettings::realistic(self.plant, index as u64)
-        } else {
-            PlantSettings::nominal(self.plant)
-        };
-        settings
+        self.settings(index)
             .build(
                 &config.robot,
                 &config.object,
@@ -390,6 +394,21 @@ impl Row {
                 config.mpc.dt,
             )
             .map_err(|e| CliError::field(e, "plant"))
+    }
+}
+
+impl Row {
+    fn settings(&self, index: usize) -> PlantSettings {
+        if self.realistic {
+            PlantSettings::realistic(self.plant, index as u64)
+        } else {
+            PlantSettings::nominal(self.plant)
+        }
+    }
+
+    /// The true box's floor friction in scenario number `index`.
+    fn plant_mu(&self, config: &Config, index: usize) -> f64 {
+        self.settings(index).mismatch.apply(&config.object).mu
     }
 }
 
@@ -457,6 +476,7 @@ pub fn bench(
                     mode,
                     scenario.distance(&model),
                     config.robot.v_max,
+                    row.plant_mu(&config, index),
                 );
                 cold.record_ms(report.cold_solve_ms);
                 reports.push(report);
@@ -477,7 +497,7 @@ pub fn bench(
         report.horizon, report.hessian
     );
     println!(
-        "{:28} {:>7} {:>9} {:>6} {:>7} {:>8} {:>7} {:>6} {:>6} {:>6} {:>6} {:>6} {:>6} {:>5} {:>5} {:>7} {:>7} {:>7} {:>7}",
+        "{:28} {:>7} {:>9} {:>6} {:>7} {:>8} {:>7} {:>6} {:>6} {:>6} {:>6} {:>6} {:>6} {:>5} {:>5} {:>7} {:>7} {:>7} {:>7} {:>6} {:>6}",
         "scenario",
         "plant",
         "rows",
@@ -496,12 +516,14 @@ pub fn bench(
         "srv_max",
         "lat_rms",
         "lat_max",
-        "travel"
+        "travel",
+        "mu",
+        "mu_est"
     );
     for r in &report.scenarios {
         let metres = |m: Option<f64>| m.map_or("-".to_string(), |m| format!("{m:.3}"));
         println!(
-            "{:28} {:>7} {:>9} {:>6} {:>7} {:>8.3} {:>7.1} {:>6.2} {:>6} {:>6.2} {:>6.2} {:>6.2} {:>6} {:>5} {:>5} {:>7.1} {:>7} {:>7} {:>7.3}",
+            "{:28} {:>7} {:>9} {:>6} {:>7} {:>8.3} {:>7.1} {:>6.2} {:>6} {:>6.2} {:>6.2} {:>6.2} {:>6} {:>5} {:>5} {:>7.1} {:>7} {:>7} {:>7.3} {:>6.3} {:>6}",
             r.name,
             r.plant,
             r.rows,
@@ -520,7 +542,9 @@ pub fn bench(
             r.max_server_time_ms,
             metres(r.lateral_rmse_m),
             metres(r.lateral_max_m),
-            r.box_travel_m
+            r.box_travel_m,
+            r.plant_mu,
+            metres(r.friction_mu_estimate)
         );
     }
     println!(
@@ -579,6 +603,7 @@ pub fn demo(config: Config, row: &Row, scenario: &str) -> Result<bool, CliError>
         config.mpc.mode,
         scenario.distance(&config.model()),
         config.robot.v_max,
+        row.plant_mu(&config, 0),
     );
     println!(
         "{}: final error {:.3} m after {:.1} s simulated (time ratio {:.2}); {} steps, warm solve p50 {:.2} ms, p99 {:.2} ms, max {:.2} ms; {} deadline misses",

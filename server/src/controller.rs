@@ -39,6 +39,7 @@ use freepush_ipopt::{
 use freepush_model::state::{ix, STATE_NAMES};
 use freepush_model::{Control, State, NU, NX};
 
+use crate::adapt::FrictionEstimator;
 use crate::config::{Config, HessianStrategy};
 use crate::ocp::{u_index, x_index, PushProblem, Reference, BLOCK};
 
@@ -186,6 +187,9 @@ pub struct StepOutput {
     pub adjustments: Vec<Adjustment>,
     /// Path steps: where the planned-from box is on the path.
     pub path: Option<PathStatus>,
+    /// With online friction adaptation on: the floor friction μ_g this
+    /// step planned with (the estimate after observing its state).
+    pub friction_mu: Option<f64>,
 }
 
 /// The last accepted plan, replayed when a solve fails.
@@ -219,6 +223,8 @@ pub struct Controller {
     route_goal: Option<[f64; 3]>,
     /// How the pose goal `route_goal` is planned.
     route: Route,
+    /// Online friction adaptation, when on.
+    friction: Option<FrictionEstimator>,
 }
 
 /// How a pose goal is planned when routes are on
@@ -275,6 +281,14 @@ impl Controller {
         let problem = PushProblem::new(&config);
         let solver = Solver::new(problem, &ipopt_options(&config))?;
         let n = BLOCK * config.mpc.horizon;
+        let friction = config.adaptation.enabled.then(|| {
+            FrictionEstimator::new(
+                config.adaptation,
+                &config.model(),
+                config.mpc.dt,
+                config.mpc.substeps,
+            )
+        });
         Ok(Self {
             config,
             solver,
@@ -289,6 +303,7 @@ impl Controller {
             path: None,
             route_goal: None,
             route: Route::Unplanned,
+            friction,
         })
     }
 
@@ -307,11 +322,14 @@ impl Controller {
     /// (a new Ipopt instance, and a cold start, when it changes).
     fn use_problem(&mut self, tracking: bool) -> Result<(), ControllerError> {
         if self.solver.problem().is_tracking() != tracking {
-            let problem = if tracking {
+            let mut problem = if tracking {
                 PushProblem::tracking(&self.config)
             } else {
                 PushProblem::new(&self.config)
             };
+            if let Some(f) = &self.friction {
+                problem.set_friction_mu(f.mu());
+            }
             self.solver = Solver::new(problem, &ipopt_options(&self.config))?;
             self.forget_solution();
         }
@@ -329,10 +347,17 @@ impl Controller {
         Ok(())
     }
 
-    /// Forgets the previous plan and the progress along the path: the
-    /// next step starts cold.
+    /// Forgets the previous plan, the progress along the path and the
+    /// friction estimate (the box may be another): the next step starts
+    /// cold, with the configured friction.
     pub fn reset(&mut self) {
         self.forget_plan();
+        if let Some(f) = &mut self.friction {
+            f.reset();
+            self.solver
+                .problem_mut()
+                .set_friction_mu(self.config.object.mu);
+        }
         if let Some((_, tracker)) = &mut self.path {
             *tracker = PathTracker::new();
         }
@@ -356,6 +381,20 @@ impl Controller {
         self.skipped = 0;
         self.goal = None;
         self.progress.reset();
+    }
+
+    /// The friction estimator's observation of the measured `state` (one
+    /// period after the last step's); the problem plans with its estimate.
+    /// `None` when adaptation is off.
+    fn adapt(&mut self, state: &State) -> Option<f64> {
+        let mu = self.friction.as_mut()?.observe(state).mu;
+        self.solver.problem_mut().set_friction_mu(mu);
+        Some(mu)
+    }
+
+    /// The current friction estimate, when adaptation is on.
+    pub fn friction_mu(&self) -> Option<f64> {
+        self.friction.as_ref().map(FrictionEstimator::mu)
     }
 
     /// Clamps the measured state into the OCP's bounds.
@@ -545,6 +584,7 @@ impl Controller {
         let budget_ms = self.config.mpc.deadline_ms;
         let margin_ms = STEP_MARGIN_MS.min(0.1 * budget_ms);
         let deadline = started + Duration::from_secs_f64((budget_ms - margin_ms) / 1e3);
+        let friction_mu = self.adapt(state);
         let (x0, adjustments) = self.adjust(state);
         if let Some(g) = self.goal.replace(goal) {
             if reset_on_goal_change && (g[0] - goal[0]).hypot(g[1] - goal[1]) > GOAL_CHANGE {
@@ -624,6 +664,7 @@ impl Controller {
             plan: Plan::default(),
             adjustments,
             path: None,
+            friction_mu,
         };
         if let Some((report, solution)) = attempts.best {
             let plan = self.plan_of(&solution.x);
@@ -651,6 +692,7 @@ impl Controller {
     /// next step, or a stop. A cut solve would only degrade the warm start;
     /// skipping keeps it, and the next solve shifts it by the skipped steps.
     pub fn skip(&mut self, state: &State) -> StepOutput {
+        let friction_mu = self.adapt(state);
         let (_, adjustments) = self.adjust(state);
         let mut out = StepOutput {
             command: Command::default(),
@@ -666,6 +708,7 @@ impl Controller {
             plan: Plan::default(),
             adjustments,
             path: None,
+            friction_mu,
         };
         if self.warm_source.is_some() {
             self.skipped += 1;
@@ -849,6 +892,22 @@ fn shift_solution(problem: &PushProblem, prev: &Solution, out: &mut Solution, st
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn steps_report_the_friction_they_planned_with_only_when_adapting() {
+        let state: State = [0.0; NX];
+        let goal = [1.5, 0.0, 0.0];
+        let mut off = Controller::new(Config::default()).unwrap();
+        assert_eq!(off.step(&state, goal).unwrap().friction_mu, None);
+        assert_eq!(off.friction_mu(), None);
+        let mut config = Config::default();
+        config.adaptation.enabled = true;
+        let mut on = Controller::new(config.clone()).unwrap();
+        // At rest nothing is learnt: the configured μ.
+        let out = on.step(&state, goal).unwrap();
+        assert_eq!(out.friction_mu, Some(config.object.mu));
+        assert_eq!(on.solver.problem().model().object.mu, config.object.mu);
+    }
 
     #[test]
     fn a_box_that_comes_no_closer_for_a_second_is_stalled() {

@@ -245,6 +245,19 @@ impl PushProblem {
         &self.model
     }
 
+    /// Plans with floor friction `mu` from the next solve on (online
+    /// adaptation): only the model's friction changes, so the Ipopt
+    /// instance, its structures and the warm start stay valid.
+    pub fn set_friction_mu(&mut self, mu: f64) {
+        if mu != self.model.object.mu {
+            let object = freepush_model::ObjectParams {
+                mu,
+                ..self.model.object
+            };
+            self.model = Model::new(self.model.robot, object);
+        }
+    }
+
     /// Sets the measured state `x⁰`; in stable mode also the curvature
     /// band of its contact offset, which the plan holds.
     pub fn set_initial_state(&mut self, x0: State) {
@@ -791,6 +804,24 @@ mod tests {
             g[c] += lambda[r] * v;
         }
         g
+    }
+
+    #[test]
+    fn friction_set_between_solves_changes_the_dynamics_only() {
+        let config = Config::default();
+        let mut p = PushProblem::new(&config);
+        let x: State = [0.0, 0.0, 0.0, 0.2, 0.1, 0.2, 0.05, 0.1, -0.05];
+        let u: Control = [0.1, 0.2];
+        let before = p.step(&x, &u);
+        let (lower, upper) = (p.bounds().0.to_vec(), p.bounds().1.to_vec());
+        p.set_friction_mu(0.6);
+        assert_eq!(p.model().object.mu, 0.6);
+        let mut object = config.object;
+        object.mu = 0.6;
+        let expected = Model::new(config.robot, object).rk4(&x, &u, p.dt(), p.substeps());
+        assert_eq!(p.step(&x, &u), expected);
+        assert_ne!(p.step(&x, &u), before);
+        assert_eq!((p.bounds().0, p.bounds().1), (&lower[..], &upper[..]));
     }
 
     #[test]

@@ -188,6 +188,10 @@ pub struct StepResult {
     /// The observed box came no closer to the goal over the last second.
     #[prost(bool, tag = "14")]
     pub stalled: bool,
+    /// The floor friction the plan was made with, when online adaptation
+    /// is on (0 when off).
+    #[prost(double, tag = "15")]
+    pub friction_mu_estimate: f64,
 }
 
 #[derive(Clone, Copy, PartialEq, Eq, Debug, prost::Enumeration)]

@@ -585,6 +585,7 @@ async fn answer(
     reply.deadline_missed = r.deadline_missed;
     reply.push_force = r.push_force;
     reply.stalled = r.stalled;
+    reply.friction_mu_estimate = r.friction_mu_estimate;
     reply.adjusted_fields = r.adjustments.into_iter().map(|a| a.field).collect();
     reply.plan = r.plan;
     Ok((reply, true))

@@ -82,6 +82,7 @@ fn step_result(out: &StepOutput, include_plan: bool) -> wire::StepResult {
         plan: include_plan.then(|| convert::trajectory(&out.plan)),
         handle_time_ns: 0,
         stalled: out.stalled,
+        friction_mu_estimate: out.friction_mu.unwrap_or(0.0),
     }
 }
 
