@@ -8,6 +8,7 @@
 //! [`freepush_config`] ([`RobotParams`](freepush_config::RobotParams),
 //! [`ObjectParams`](freepush_config::ObjectParams),
 //! [`MpcSettings`](freepush_config::MpcSettings),
+//! [`AdaptationSettings`](freepush_config::AdaptationSettings),
 //! [`SessionSettings`](freepush_config::SessionSettings)), and
 //! [`effective`] shows the complete configuration a message means.
 //!
@@ -159,6 +160,33 @@ impl MpcBuilder {
     }
 }
 
+/// Builds [`pb::AdaptationSettings`] (online friction adaptation).
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct AdaptationBuilder(pub pb::AdaptationSettings);
+
+impl AdaptationBuilder {
+    setters! {
+        /// Fit μ_g online and plan with the estimate
+        enabled: bool,
+        /// Informative control periods kept in the sliding window
+        window: u32,
+        /// Informative periods needed before the estimate moves
+        min_samples: u32,
+        /// Periods per model rollout
+        segment: u32,
+        /// Robot and box speed below which a period is skipped, m/s
+        min_speed: f64,
+        /// Lower clamp of the estimate, as a fraction of `object.mu`
+        min_scale: f64,
+        /// Upper clamp of the estimate, as a multiple of `object.mu`
+        max_scale: f64,
+        /// Standard deviation of the measured contact coordinates, m
+        noise_m: f64,
+        /// Spread of the prior on μ_g, as a fraction of `object.mu`
+        prior_fraction: f64,
+    }
+}
+
 /// Builds a [`pb::Config`]; sections never touched stay absent.
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct ConfigBuilder {
@@ -190,6 +218,14 @@ impl ConfigBuilder {
     pub fn mpc(mut self, f: impl FnOnce(MpcBuilder) -> MpcBuilder) -> Self {
         let b = f(MpcBuilder(self.config.mpc.take().unwrap_or_default()));
         self.config.mpc = Some(b.0);
+        self
+    }
+
+    pub fn adaptation(mut self, f: impl FnOnce(AdaptationBuilder) -> AdaptationBuilder) -> Self {
+        let b = f(AdaptationBuilder(
+            self.config.adaptation.take().unwrap_or_default(),
+        ));
+        self.config.adaptation = Some(b.0);
         self
     }
 
@@ -291,7 +327,7 @@ mod tests {
     #[test]
     fn untouched_sections_stay_absent() {
         let c = ConfigBuilder::new().mpc(|m| m.horizon(12)).build();
-        assert!(c.robot.is_none() && c.object.is_none());
+        assert!(c.robot.is_none() && c.object.is_none() && c.adaptation.is_none());
         let m = c.mpc.unwrap();
         assert_eq!(m.horizon, Some(12));
         assert_eq!(m.dt, None);
@@ -334,6 +370,31 @@ mod tests {
         assert_eq!(e.mpc.dt, freepush_config::MpcSettings::default().dt);
         assert_eq!(e.mpc.mode, freepush_config::MpcMode::Stable);
         assert_eq!(e.mpc.stable_contact_mu, 0.3);
+    }
+
+    #[test]
+    fn adaptation_setters_fill_their_fields() {
+        let c = ConfigBuilder::new()
+            .adaptation(|a| a.enabled(true).window(60).max_scale(1.5))
+            .build();
+        let a = c.adaptation.clone().unwrap();
+        assert_eq!(
+            (a.enabled, a.window, a.max_scale, a.min_samples),
+            (Some(true), Some(60), Some(1.5), None)
+        );
+        let e = effective(&c).unwrap().adaptation;
+        let d = freepush_config::AdaptationSettings::default();
+        assert_eq!(
+            e,
+            freepush_config::AdaptationSettings {
+                enabled: true,
+                window: 60,
+                max_scale: 1.5,
+                ..d
+            }
+        );
+        let json = parse_partial(r#"{"adaptation": {"enabled": true, "noise_m": 0.002}}"#).unwrap();
+        assert_eq!(json.adaptation.unwrap().noise_m, Some(0.002));
     }
 
     #[test]

@@ -59,6 +59,7 @@ async fn closed_loop_push_through_grpc_reaches_its_goal() {
         assert_eq!(s.reply.seq, k as u64);
         assert!(s.reply.v.is_finite() && s.reply.omega.is_finite());
         assert!(!s.reply.contact_lost, "step {k}: contact lost");
+        assert_eq!(s.reply.friction_mu_estimate, 0.0, "adaptation is off");
     }
     assert_eq!(out.dropped(), 0);
     // The server's view of it.
@@ -70,6 +71,36 @@ async fn closed_loop_push_through_grpc_reaches_its_goal() {
             client.stats().await.unwrap().active_sessions == 0
         })
         .await
+    );
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn replies_carry_the_friction_estimate_when_adapting() {
+    let server = Server::start(&[]);
+    let client = server.client().await;
+    let config = ConfigBuilder::new()
+        .adaptation(|a| a.enabled(true).window(20).min_samples(10).segment(5))
+        .build();
+    let options = LoopOptions {
+        time_limit: 15.0,
+        tolerance: 0.05,
+        ..Default::default()
+    };
+    let out = push(&client, &config, 1.5, 0.0, options, "e2e adapting").await;
+    let mu = freepush_e2e::effective(&config).object.mu;
+    let solved: Vec<f64> = out
+        .steps
+        .iter()
+        .filter(|s| s.reply.source == pb::CommandSource::Plan as i32)
+        .map(|s| s.reply.friction_mu_estimate)
+        .collect();
+    assert!(solved.len() > 20, "{} solved steps", solved.len());
+    // The configured μ until the window is full enough, then an estimate
+    // inside the clamp (the model plant is the controller's own box).
+    assert_eq!(solved[0], mu);
+    assert!(
+        solved.iter().all(|m| (0.5 * mu..=2.0 * mu).contains(m)),
+        "{solved:?}"
     );
 }
 
