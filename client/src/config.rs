@@ -377,7 +377,7 @@ mod tests {
         let c = ConfigBuilder::new()
             .adaptation(|a| a.enabled(true).window(60).max_scale(1.5))
             .build();
-        let a = c.adaptation.clone().unwrap();
+        let a = c.adaptation.unwrap();
         assert_eq!(
             (a.enabled, a.window, a.max_scale, a.min_samples),
             (Some(true), Some(60), Some(1.5), None)

@@ -634,14 +634,22 @@ mod tests {
         let mut e = FrictionEstimator::new(settings(), &nominal, DT, 1);
         let started = std::time::Instant::now();
         let mut fits = 0;
+        let mut longest = std::time::Duration::ZERO;
         for x in &states {
+            let t = std::time::Instant::now();
             fits += usize::from(e.observe(x).fitted);
+            longest = longest.max(t.elapsed());
         }
         let per_step = started.elapsed().as_secs_f64() / states.len() as f64;
         assert!(fits > 150, "{fits} fits");
-        eprintln!("{:.3} ms per step", per_step * 1e3);
+        eprintln!(
+            "{:.3} ms per step, longest {:.3} ms",
+            per_step * 1e3,
+            longest.as_secs_f64() * 1e3
+        );
         // Generous for a debug build on a loaded machine; the release
         // figure is in BENCHMARKS.md.
+        assert!(longest.as_secs_f64() < 20e-3, "{longest:?}");
         assert!(per_step < 5e-3, "{:.3} ms per step", per_step * 1e3);
     }
 }

@@ -60,6 +60,41 @@ def test_full_config_dict_sets_every_section() -> None:
     assert c.mpc.deadline_ms == 80.0
 
 
+def test_adaptation_fields_map_by_name() -> None:
+    c = freepush.to_config(
+        {
+            "adaptation": {
+                "enabled": True,
+                "window": 60,
+                "min_samples": 30,
+                "segment": 10,
+                "min_speed": 0.05,
+                "min_scale": 0.7,
+                "max_scale": 1.5,
+                "noise_m": 0.002,
+                "prior_fraction": 0.5,
+            }
+        }
+    )
+    a = c.adaptation
+    assert a.enabled and a.window == 60 and a.min_samples == 30 and a.segment == 10
+    assert (a.min_speed, a.min_scale, a.max_scale) == (0.05, 0.7, 1.5)
+    assert (a.noise_m, a.prior_fraction) == (0.002, 0.5)
+    assert not c.HasField("mpc")
+    partial = freepush.to_config({"adaptation": {"enabled": False}})
+    assert partial.adaptation.HasField("enabled") and not partial.adaptation.enabled
+    assert not partial.adaptation.HasField("window")
+    with pytest.raises(freepush.InputError) as e:
+        freepush.to_config({"adaptation": {"windw": 3}})
+    assert refused(e) == "config.adaptation.windw"
+
+
+def test_reply_carries_the_friction_estimate_field() -> None:
+    reply = pb.ControlReply(friction_mu_estimate=0.45)
+    assert reply.friction_mu_estimate == 0.45
+    assert pb.ControlReply().friction_mu_estimate == 0.0
+
+
 def test_unset_fields_stay_unset() -> None:
     c = freepush.to_config({"mpc": {"horizon": 12, "dt": None}})
     assert c.HasField("mpc") and not c.HasField("robot") and not c.HasField("object")

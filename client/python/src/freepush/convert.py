@@ -23,8 +23,12 @@ The JSON configuration schema is the proto's own field names:
 "stage_position_weight", "phi_max_deg", "d_margin", "min_push_force",
 "deadline_ms", "max_iter", "hessian", "tol", "path_weight",
 "path_lag_fraction", "route_speed", "route_radius", "route_weight", "mode",
-"stable_contact_mu"}}``, every field optional
-(``"mode"`` is ``"free"`` or ``"stable"``, the stable-pushing baseline).
+"stable_contact_mu"}, "adaptation": {"enabled", "window", "min_samples",
+"segment", "min_speed", "min_scale", "max_scale", "noise_m",
+"prior_fraction"}}``, every field optional
+(``"mode"`` is ``"free"`` or ``"stable"``, the stable-pushing baseline;
+``"adaptation"`` is online friction adaptation, whose estimate replies carry
+as ``friction_mu_estimate``).
 """
 
 from __future__ import annotations
@@ -369,8 +373,8 @@ def session_config(
 
     ``config`` is a ``Config`` (message or dict) or a whole ``SessionConfig``
     (then ``goal`` and ``options`` override its fields). A dict may also
-    carry the session-level keys next to its ``robot``/``object``/``mpc``
-    sections (and ``goal``). ``options`` are the
+    carry the session-level keys next to its
+    ``robot``/``object``/``mpc``/``adaptation`` sections (and ``goal``). ``options`` are the
     other ``SessionConfig`` fields: ``goal_tolerance`` (m, default 0.05),
     ``contact_tolerance`` (m, default 0.05), ``include_plan`` (replies carry
     the planned trajectories), ``session_name`` (free text for the server's
