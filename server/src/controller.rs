@@ -27,6 +27,11 @@
 //! so the box arrives at the route's speed; under the terminal cost alone
 //! the plan arrives at the end of its receding horizon and the box creeps
 //! in (BENCHMARKS.md section 4).
+//!
+//! With online friction adaptation ([`crate::config::AdaptationSettings`],
+//! off by default) every measured state also goes to a
+//! [`FrictionEstimator`], and the problem plans with its estimate of μ_g
+//! from that step on.
 
 use std::time::{Duration, Instant};
 

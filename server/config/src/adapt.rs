@@ -9,8 +9,11 @@ use serde::Serialize;
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct AdaptationSettings {
     /// Fit μ_g online and plan with the estimate. Default false: on the
-    /// physics plant with ±20 % mismatch it did not reach more goals
-    /// (BENCHMARKS.md section 4, "Online friction adaptation").
+    /// physics plant with ±20 % mismatch every goal was reached either
+    /// way and the boxes arrived slightly later with it (median time ratio
+    /// 3.02 → 3.08 realistic), the estimate running to the lower clamp; on
+    /// the model plant it changed nothing (BENCHMARKS.md section 4,
+    /// "Online friction adaptation").
     pub enabled: bool,
     /// Informative control periods kept in the sliding window. Default 100
     /// (10 s at δt = 0.1): pushing shows μ only in the box's transients, and
