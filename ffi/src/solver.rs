@@ -4,7 +4,7 @@ use std::ffi::{c_void, CString};
 use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::ptr;
 use std::sync::{Mutex, MutexGuard};
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 use ipopt_sys as sys;
 
@@ -71,6 +71,10 @@ struct Callbacks<P> {
     g_upper: Vec<f64>,
     deadline: Option<Instant>,
     deadline_hit: bool,
+    /// When the intermediate callback last ran in this solve, and the
+    /// longest time between two of its calls (one iteration).
+    last_iteration: Option<Instant>,
+    longest_iteration: Duration,
     /// Set by the first panicking callback; from then on the evaluation callbacks fail without
     /// calling the problem, and the intermediate callback stops Ipopt.
     panic: Option<String>,
@@ -173,6 +177,8 @@ impl<P: Problem> Solver<P> {
             g_upper: vec![f64::INFINITY; m],
             deadline: None,
             deadline_hit: false,
+            last_iteration: None,
+            longest_iteration: Duration::ZERO,
             panic: None,
             progress: Progress::NONE,
         };
@@ -411,8 +417,10 @@ impl<P: Problem> Solver<P> {
     /// max_cpu_time counts the whole process's CPU time cumulatively, so it is useless here).
     ///
     /// The deadline is checked once per Ipopt iteration (after the iteration's function
-    /// evaluations and linear solve), so a solve overruns it by at most one iteration. A
-    /// deadline already in the past stops at the initial point (0 iterations).
+    /// evaluations and linear solve): the solve stops as soon as the next iteration, taking
+    /// as long as the longest one so far, would end after it, so it overruns the deadline
+    /// only by an iteration longer than all before it. A deadline already in the past stops
+    /// at the initial point (0 iterations).
     ///
     /// Blocks while another solve runs anywhere in the process.
     pub fn solve(
@@ -429,6 +437,8 @@ impl<P: Problem> Solver<P> {
         self.cb.start_mode = mode;
         self.cb.deadline = deadline;
         self.cb.deadline_hit = false;
+        self.cb.last_iteration = None;
+        self.cb.longest_iteration = Duration::ZERO;
         self.cb.panic = None;
         self.cb.progress = Progress::NONE;
 
@@ -792,8 +802,13 @@ unsafe extern "C" fn intermediate_cb<P: Problem>(
             inf_pr,
             inf_du,
         };
+        let now = Instant::now();
+        // The first call comes after the solve's set-up, not after an iteration.
+        if let Some(last) = cb.last_iteration.replace(now) {
+            cb.longest_iteration = cb.longest_iteration.max(now - last);
+        }
         match cb.deadline {
-            Some(deadline) if Instant::now() >= deadline => {
+            Some(deadline) if now + cb.longest_iteration >= deadline => {
                 cb.deadline_hit = true;
                 false
             }
