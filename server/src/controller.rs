@@ -74,9 +74,22 @@ const STEP_MARGIN_MS: f64 = 3.0;
 /// set-up and first iteration alone take about that (cold, N = 50).
 const MIN_RESTART_SOLVE: Duration = Duration::from_millis(4);
 /// Bearing of a goal inside a route's turning circle, from the robot's
-/// heading, rad, below which the terminal cost plans it instead of a route
-/// with a lead-in: 60° goals arrive that way, 90° ones do not move.
+/// heading, rad, below which a tighter turn ([`TIGHT_TURN`]) plans it
+/// instead of a route with a lead-in: 60° goals arrive that way, 90° ones
+/// need the lead-in.
 const LEAD_IN_BEARING: f64 = 75.0 * std::f64::consts::PI / 180.0;
+/// A goal inside a route's turning circle and ahead of the box gets a turn
+/// of this fraction of the radius of the arc that ends on it: `left60_1.0m`
+/// then arrives on the physics plant in 3.3–3.8 times the straight-line
+/// time instead of 8.7–10.1 under the terminal cost (BENCHMARKS.md section
+/// 4). On the model plant's soft friction 0.7, 0.8 and 0.9 all swung wide,
+/// hence [`TIGHT_ROUTE_OFF`].
+const TIGHT_TURN: f64 = 0.8;
+/// Lateral error, m, at which a box has swung wide of a tight turn and the
+/// terminal cost takes over: on the model plant's soft friction the box
+/// slides outwards in the turn and would pass 0.1 m beside the goal; on the
+/// physics plant it stays closer (0.06 was crossed there too).
+const TIGHT_ROUTE_OFF: f64 = 0.09;
 /// Arc length left on a route, m, below which the box has come to its end.
 const ROUTE_END: f64 = 0.01;
 
@@ -232,6 +245,9 @@ pub struct Controller {
     route_goal: Option<[f64; 3]>,
     /// How the pose goal `route_goal` is planned.
     route: Route,
+    /// Whether that route is a tight turn to a goal inside the turning
+    /// circle ([`TIGHT_TURN`]).
+    route_tight: bool,
     /// Converged cold starts, the start of later ones towards similar goals;
     /// shared by the controllers of one configuration in a worker.
     templates: Arc<Mutex<Templates>>,
@@ -248,8 +264,9 @@ enum Route {
     /// Along this route, the box at the tracker's progress.
     Following(Arc<BoxPath>, PathTracker),
     /// With the terminal cost alone: the goal was inside the route's
-    /// turning circle and ahead of the box, or the box came to the end of
-    /// its route beside the goal. Decided once per goal, so the problem is
+    /// turning circle, ahead of the box and closer than the robot turns at
+    /// the route's speed, or the box came to the end of its route beside
+    /// the goal. Decided once per goal, so the problem is
     /// not switched back and forth.
     Terminal,
 }
@@ -315,6 +332,7 @@ impl Controller {
             path: None,
             route_goal: None,
             route: Route::Unplanned,
+            route_tight: false,
             templates: Arc::default(),
             friction,
         })
@@ -512,30 +530,39 @@ impl Controller {
             let bearing = freepush_model::contact::wrap_angle(
                 (goal[1] - start[1]).atan2(goal[0] - start[0]) - start[2],
             );
-            // A goal inside the turning circle but ahead of the box is
-            // reached by the terminal cost's own tighter turn; one beside or
-            // behind it is not (no motion), and gets a route that goes
-            // straight on first (BENCHMARKS.md section 4).
-            self.route = if freepush_config::path::inside_turn(start, target, radius)
-                && bearing.abs() < LEAD_IN_BEARING
-            {
-                Route::Terminal
+            // A goal inside the turning circle but ahead of the box gets a
+            // tighter turn, a little tighter than the arc that ends on it so
+            // that the route ends straight, or the terminal cost when that
+            // is tighter than the robot turns at the route's speed; one
+            // beside or behind it gets a route that goes straight on first
+            // (BENCHMARKS.md section 4).
+            self.route_tight = freepush_config::path::inside_turn(start, target, radius)
+                && bearing.abs() < LEAD_IN_BEARING;
+            let radius = if self.route_tight {
+                let distance = (target[0] - start[0]).hypot(target[1] - start[1]);
+                let tight = TIGHT_TURN * distance / (2.0 * bearing.abs().sin().max(1e-9));
+                let robot_turn = speed / self.config.robot.omega_max;
+                (tight >= robot_turn).then_some(tight)
             } else {
-                freepush_config::path::route(start, target, radius)
-                    .and_then(|points| BoxPath::new(points, None, speed, PathFinish::Stop).ok())
-                    .map_or(Route::Terminal, |path| {
-                        Route::Following(Arc::new(path), PathTracker::new())
-                    })
+                Some(radius)
             };
+            self.route = radius
+                .and_then(|r| freepush_config::path::route(start, target, r))
+                .and_then(|points| BoxPath::new(points, None, speed, PathFinish::Stop).ok())
+                .map_or(Route::Terminal, |path| {
+                    Route::Following(Arc::new(path), PathTracker::new())
+                });
         }
         let Route::Following(route, tracker) = &mut self.route else {
             return Ok(None);
         };
         let route = route.clone();
         let status = tracker.observe(&route, [object[0], object[1]]);
-        if status.remaining < ROUTE_END {
+        let off_tight = self.route_tight && status.lateral_error.abs() > TIGHT_ROUTE_OFF;
+        if status.remaining < ROUTE_END || off_tight {
             // The box has come to the end of the route without reaching the
-            // goal (it passed beside it): the terminal cost finishes.
+            // goal (it passed beside it), or has swung wide of a tight turn:
+            // the terminal cost finishes.
             self.route = Route::Terminal;
             return Ok(None);
         }
