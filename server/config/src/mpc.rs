@@ -105,9 +105,9 @@ pub struct MpcSettings {
     /// (an arc of `route_radius` towards the goal, then straight to it),
     /// tracked as a path goal is, with `route_weight` for `path_weight`.
     /// A goal inside the turning circle is reached by going straight on
-    /// first if it is beside or behind the box, and by the terminal cost if
-    /// it is ahead; a box that comes to the end of its route beside the
-    /// goal is finished by the terminal cost.
+    /// first if it is beside or behind the box, and by a tighter turn if it
+    /// is ahead; a box that comes to the end of its route beside the goal,
+    /// or swings wide of a tighter turn, is finished by the terminal cost.
     /// Default 0.2, chosen on the physics plant (BENCHMARKS.md section 4,
     /// "Routes for pose goals": median time ratio 2.5 against 5.2, every
     /// goal reached). Range [0, robot.v_max].
