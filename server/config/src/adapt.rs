@@ -5,6 +5,8 @@
 use freepush_model::params::{check_range, ParamError};
 use serde::Serialize;
 
+use crate::mpc::check_count;
+
 /// Settings of the friction estimator (`adaptation` in a configuration).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct AdaptationSettings {
@@ -75,17 +77,6 @@ impl AdaptationSettings {
         check_range("adaptation.max_scale", self.max_scale, 1.0, 20.0)?;
         check_range("adaptation.noise_m", self.noise_m, 1e-5, 1.0)?;
         check_range("adaptation.prior_fraction", self.prior_fraction, 0.01, 10.0)
-    }
-}
-
-fn check_count(field: &str, value: usize, lo: usize, hi: usize) -> Result<(), ParamError> {
-    if (lo..=hi).contains(&value) {
-        Ok(())
-    } else {
-        Err(ParamError::new(
-            field,
-            format!("must be in [{lo}, {hi}], got {value}"),
-        ))
     }
 }
 

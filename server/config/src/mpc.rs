@@ -169,7 +169,13 @@ impl Default for MpcSettings {
     }
 }
 
-fn check_count(field: &str, value: usize, lo: usize, hi: usize) -> Result<(), ParamError> {
+/// `value` in `[lo, hi]`, or an error naming `field`.
+pub(crate) fn check_count(
+    field: &str,
+    value: usize,
+    lo: usize,
+    hi: usize,
+) -> Result<(), ParamError> {
     if (lo..=hi).contains(&value) {
         Ok(())
     } else {
