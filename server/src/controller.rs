@@ -67,8 +67,8 @@ const RESTART_COOLDOWN: usize = 10;
 const GOAL_CHANGE: f64 = 0.05;
 
 /// Part of a step's budget kept back from the solver, ms (at most 10 % of
-/// it): Ipopt notices the deadline only after an iteration, and the plan is
-/// built after the solve.
+/// it): an iteration can run longer than the solver predicted from the
+/// ones before it, and the plan is built after the solve.
 const STEP_MARGIN_MS: f64 = 3.0;
 /// A restart solve starts only with this much of the budget left: its
 /// set-up and first iteration alone take about that (cold, N = 50).
@@ -660,9 +660,10 @@ impl Controller {
         pose_goal: Option<[f64; 3]>,
     ) -> Result<StepOutput, ControllerError> {
         let started = Instant::now();
-        // The solver stops at the deadline only at its next iteration, and
-        // the plan and the reply come after it: keep a margin of the budget
-        // for them, so that the step as a whole stays inside it.
+        // The solver does not start an iteration that would end past its
+        // deadline, but one can take longer than those before it, and the
+        // plan and the reply come after the solve: keep a margin of the
+        // budget for them, so that the step as a whole stays inside it.
         let budget_ms = self.config.mpc.deadline_ms;
         let margin_ms = STEP_MARGIN_MS.min(0.1 * budget_ms);
         let deadline = started + Duration::from_secs_f64((budget_ms - margin_ms) / 1e3);
