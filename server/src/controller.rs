@@ -685,7 +685,7 @@ impl Controller {
         let mut attempts = Attempts::default();
 
         let tracking = self.solver.problem().is_tracking();
-        let key = pose_goal.map(|g| Key::new(tracking, &x0, g));
+        let key = pose_goal.and_then(|g| Key::new(tracking, &x0, g));
         let cold = self.warm_source.is_none();
         let mut templated = false;
         if let Some(source) = &self.warm_source {

@@ -33,6 +33,14 @@ const STATE_TOL: [f64; 6] = [0.1, 0.2, 0.2, 0.06, 0.2, 0.1];
 /// tolerances), so that the kept ones spread over the goals seen.
 const SAME: f64 = 0.25;
 
+/// Rates `[v, ω, φ̇, ḋ]` below which a start is at rest: only such starts
+/// keep and use templates. A goal that changes while the box moves
+/// starts from states too far apart for a template to be a good start:
+/// under `freepush load` such templates cost more deadline misses than
+/// they saved (BENCHMARKS.md section 6).
+const REST_RATES: [usize; 4] = [ix::V, ix::OMEGA, ix::PHI_DOT, ix::D_DOT];
+const REST: [f64; 4] = [0.02, 0.05, 0.05, 0.02];
+
 /// The robot-relative part of a state, the part a rigid motion keeps.
 const RELATIVE: [usize; 6] = [ix::V, ix::OMEGA, ix::PHI, ix::D, ix::PHI_DOT, ix::D_DOT];
 
@@ -48,8 +56,17 @@ pub struct Key {
 
 impl Key {
     /// The key of a solve from `x0` towards the pose goal `goal` (world
-    /// frame), of the tracking problem or the terminal-cost one.
-    pub fn new(tracking: bool, x0: &State, goal: [f64; 3]) -> Self {
+    /// frame), of the tracking problem or the terminal-cost one; `None`
+    /// unless the robot and the box are at rest ([`REST`]).
+    pub fn new(tracking: bool, x0: &State, goal: [f64; 3]) -> Option<Self> {
+        let at_rest = REST_RATES
+            .iter()
+            .zip(REST)
+            .all(|(&i, limit)| x0[i].abs() <= limit);
+        at_rest.then(|| Self::any(tracking, x0, goal))
+    }
+
+    fn any(tracking: bool, x0: &State, goal: [f64; 3]) -> Self {
         let pose = [x0[ix::X], x0[ix::Y], x0[ix::THETA]];
         let (s, c) = pose[2].sin_cos();
         let (dx, dy) = (goal[0] - pose[0], goal[1] - pose[1]);
@@ -203,7 +220,7 @@ mod tests {
     #[test]
     fn a_goal_seen_alike_from_another_pose_finds_the_template() {
         let mut t = Templates::default();
-        let key = Key::new(false, &state([0.0, 0.0, 0.0], 0.0), [1.5, 0.5, 0.3]);
+        let key = Key::new(false, &state([0.0, 0.0, 0.0], 0.0), [1.5, 0.5, 0.3]).unwrap();
         t.insert(key, &Solution::default());
         // The same goal relative to a robot moved and turned by 90°.
         let quarter = std::f64::consts::FRAC_PI_2;
@@ -211,26 +228,32 @@ mod tests {
             true,
             &state([2.0, 1.0, quarter], 0.0),
             [1.5, 2.5, 0.3 + quarter],
-        );
+        )
+        .unwrap();
         assert!(t.nearest(&moved, 1.0).is_none(), "the other problem");
         let moved = Key::new(
             false,
             &state([2.0, 1.0, quarter], 0.0),
             [1.5, 2.5, 0.3 + quarter],
-        );
+        )
+        .unwrap();
         assert_eq!(t.nearest(&moved, 1.0), Some(0));
         // Another contact angle, or a goal 0.5 m away, is not close.
-        let phi = Key::new(false, &state([0.0, 0.0, 0.0], 0.3), [1.5, 0.5, 0.3]);
+        let phi = Key::new(false, &state([0.0, 0.0, 0.0], 0.3), [1.5, 0.5, 0.3]).unwrap();
         assert!(t.nearest(&phi, 1.0).is_none());
-        let far = Key::new(false, &state([0.0, 0.0, 0.0], 0.0), [1.5, 1.0, 0.3]);
+        let far = Key::new(false, &state([0.0, 0.0, 0.0], 0.0), [1.5, 1.0, 0.3]).unwrap();
         assert!(t.nearest(&far, 1.0).is_none());
         // One 0.2 m away is kept beside it; a very near one replaces it.
-        let beside = Key::new(false, &state([0.0, 0.0, 0.0], 0.0), [1.5, 0.7, 0.3]);
+        let beside = Key::new(false, &state([0.0, 0.0, 0.0], 0.0), [1.5, 0.7, 0.3]).unwrap();
         t.insert(beside, &Solution::default());
         assert_eq!(t.len(), 2);
-        let same = Key::new(false, &state([0.0, 0.0, 0.0], 0.0), [1.52, 0.5, 0.3]);
+        let same = Key::new(false, &state([0.0, 0.0, 0.0], 0.0), [1.52, 0.5, 0.3]).unwrap();
         t.insert(same, &Solution::default());
         assert_eq!(t.len(), 2);
+        // A start in motion neither keeps nor finds templates.
+        let mut moving = state([0.0, 0.0, 0.0], 0.0);
+        moving[ix::V] = 0.1;
+        assert!(Key::new(false, &moving, [1.5, 0.5, 0.3]).is_none());
     }
 
     #[test]
