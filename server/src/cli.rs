@@ -406,9 +406,7 @@ impl Row {
             )
             .map_err(|e| CliError::field(e, "plant"))
     }
-}
 
-impl Row {
     fn settings(&self, index: usize) -> PlantSettings {
         if self.realistic {
             PlantSettings::realistic(self.plant, index as u64)

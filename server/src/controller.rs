@@ -245,9 +245,6 @@ pub struct Controller {
     route_goal: Option<[f64; 3]>,
     /// How the pose goal `route_goal` is planned.
     route: Route,
-    /// Whether that route is a tight turn to a goal inside the turning
-    /// circle ([`TIGHT_TURN`]).
-    route_tight: bool,
     /// Converged cold starts, the start of later ones towards similar goals;
     /// shared by the controllers of one configuration in a worker.
     templates: Arc<Mutex<Templates>>,
@@ -261,8 +258,13 @@ pub struct Controller {
 enum Route {
     /// Not yet decided: the next step draws a route.
     Unplanned,
-    /// Along this route, the box at the tracker's progress.
-    Following(Arc<BoxPath>, PathTracker),
+    /// Along this route, the box at the tracker's progress; `tight` for a
+    /// tight turn to a goal inside the turning circle ([`TIGHT_TURN`]).
+    Following {
+        path: Arc<BoxPath>,
+        tracker: PathTracker,
+        tight: bool,
+    },
     /// With the terminal cost alone: the goal was inside the route's
     /// turning circle, ahead of the box and closer than the robot turns at
     /// the route's speed, or the box came to the end of its route beside
@@ -332,7 +334,6 @@ impl Controller {
             path: None,
             route_goal: None,
             route: Route::Unplanned,
-            route_tight: false,
             templates: Arc::default(),
             friction,
         })
@@ -390,9 +391,7 @@ impl Controller {
     }
 
     fn templates(&self) -> MutexGuard<'_, Templates> {
-        // Templates are only a start: a panic that left them half-updated
-        // leaves nothing that a solve would not repair.
-        self.templates.lock().unwrap_or_else(|e| e.into_inner())
+        lock(&self.templates)
     }
 
     /// Changes the per-step wall-clock deadline, ms (must be > 0).
@@ -536,9 +535,9 @@ impl Controller {
             // is tighter than the robot turns at the route's speed; one
             // beside or behind it gets a route that goes straight on first
             // (BENCHMARKS.md section 4).
-            self.route_tight = freepush_config::path::inside_turn(start, target, radius)
+            let tight = freepush_config::path::inside_turn(start, target, radius)
                 && bearing.abs() < LEAD_IN_BEARING;
-            let radius = if self.route_tight {
+            let radius = if tight {
                 let distance = (target[0] - start[0]).hypot(target[1] - start[1]);
                 let tight = TIGHT_TURN * distance / (2.0 * bearing.abs().sin().max(1e-9));
                 let robot_turn = speed / self.config.robot.omega_max;
@@ -549,16 +548,23 @@ impl Controller {
             self.route = radius
                 .and_then(|r| freepush_config::path::route(start, target, r))
                 .and_then(|points| BoxPath::new(points, None, speed, PathFinish::Stop).ok())
-                .map_or(Route::Terminal, |path| {
-                    Route::Following(Arc::new(path), PathTracker::new())
+                .map_or(Route::Terminal, |path| Route::Following {
+                    path: Arc::new(path),
+                    tracker: PathTracker::new(),
+                    tight,
                 });
         }
-        let Route::Following(route, tracker) = &mut self.route else {
+        let Route::Following {
+            path: route,
+            tracker,
+            tight,
+        } = &mut self.route
+        else {
             return Ok(None);
         };
         let route = route.clone();
         let status = tracker.observe(&route, [object[0], object[1]]);
-        let off_tight = self.route_tight && status.lateral_error.abs() > TIGHT_ROUTE_OFF;
+        let off_tight = *tight && status.lateral_error.abs() > TIGHT_ROUTE_OFF;
         if status.remaining < ROUTE_END || off_tight {
             // The box has come to the end of the route without reaching the
             // goal (it passed beside it), or has swung wide of a tight turn:
@@ -684,9 +690,12 @@ impl Controller {
         }
         let mut attempts = Attempts::default();
 
-        let tracking = self.solver.problem().is_tracking();
-        let key = pose_goal.and_then(|g| Key::new(tracking, &x0, g));
+        // Only a cold start keeps or uses templates.
         let cold = self.warm_source.is_none();
+        let tracking = self.solver.problem().is_tracking();
+        let key = pose_goal
+            .filter(|_| cold)
+            .and_then(|g| Key::new(tracking, &x0, g));
         let mut templated = false;
         if let Some(source) = &self.warm_source {
             let steps = 1 + std::mem::take(&mut self.skipped);
@@ -695,11 +704,7 @@ impl Controller {
             attempts.record(&report, self.solver.solution());
         } else if let Some(key) = &key {
             let horizon = self.solver.problem().horizon();
-            let found = self
-                .templates
-                .lock()
-                .unwrap_or_else(|e| e.into_inner())
-                .start_for(key, horizon, &mut self.warm);
+            let found = lock(&self.templates).start_for(key, horizon, &mut self.warm);
             if found {
                 templated = true;
                 // Half the budget at most: a template that turns out a poor
@@ -781,7 +786,7 @@ impl Controller {
             out.plan = plan.clone();
             // A converged cold start that moves the box is a template for
             // later ones (a stuck plan would teach them to stay put).
-            if let (true, Some(key)) = (cold && report.status == Status::Converged, key) {
+            if let Some(key) = key.filter(|_| report.status == Status::Converged) {
                 if !self.is_stuck(&solution.x) {
                     self.templates().insert(key, &solution);
                 }
@@ -904,6 +909,12 @@ impl Controller {
             controls,
         }
     }
+}
+
+/// The templates, locked. They are only a start: a panic that left them
+/// half-updated leaves nothing that a solve would not repair.
+fn lock(templates: &Mutex<Templates>) -> MutexGuard<'_, Templates> {
+    templates.lock().unwrap_or_else(|e| e.into_inner())
 }
 
 /// Solves of one step and the best successful one.

@@ -18,7 +18,8 @@ use freepush_model::{State, NX};
 
 use crate::ocp::x_index;
 
-/// Templates kept per controller; the oldest goes first.
+/// Templates kept per configuration (about 17 kB each at N = 50: the primal
+/// and the three multiplier vectors); the oldest goes first.
 const CAPACITY: usize = 64;
 
 /// How far a template may be from the start it is used for: goal position
@@ -130,18 +131,6 @@ impl Templates {
         }
     }
 
-    pub fn len(&self) -> usize {
-        self.entries.len()
-    }
-
-    pub fn is_empty(&self) -> bool {
-        self.entries.is_empty()
-    }
-
-    pub fn clear(&mut self) {
-        self.entries.clear();
-    }
-
     /// Keeps `solution` as the template of `key`, in place of one that is
     /// very close to it.
     pub fn insert(&mut self, key: Key, solution: &Solution) {
@@ -246,10 +235,10 @@ mod tests {
         // One 0.2 m away is kept beside it; a very near one replaces it.
         let beside = Key::new(false, &state([0.0, 0.0, 0.0], 0.0), [1.5, 0.7, 0.3]).unwrap();
         t.insert(beside, &Solution::default());
-        assert_eq!(t.len(), 2);
+        assert_eq!(t.entries.len(), 2);
         let same = Key::new(false, &state([0.0, 0.0, 0.0], 0.0), [1.52, 0.5, 0.3]).unwrap();
         t.insert(same, &Solution::default());
-        assert_eq!(t.len(), 2);
+        assert_eq!(t.entries.len(), 2);
         // A start in motion neither keeps nor finds templates.
         let mut moving = state([0.0, 0.0, 0.0], 0.0);
         moving[ix::V] = 0.1;

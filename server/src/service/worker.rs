@@ -125,15 +125,12 @@ impl Worker {
                 format!("creating the controller: {e}"),
             )
         })?;
-        let shared = match self.templates.iter().position(|(c, _)| *c == key) {
-            Some(i) => self.templates.remove(i).1,
-            None => controller.templates_handle(),
-        };
-        controller.share_templates(shared.clone());
-        if self.templates.len() == TEMPLATE_CONFIGS {
+        if let Some(i) = self.templates.iter().position(|(c, _)| *c == key) {
+            controller.share_templates(self.templates.remove(i).1);
+        } else if self.templates.len() == TEMPLATE_CONFIGS {
             self.templates.remove(0);
         }
-        self.templates.push((key, shared));
+        self.templates.push((key, controller.templates_handle()));
         self.sessions.insert(o.session, controller);
         Ok(response::Body::Opened(wire::Opened {
             pid: std::process::id(),
