@@ -137,6 +137,8 @@ impl MpcBuilder {
         route_finish_factor: f64,
         /// Stable mode: contact friction bounding the curvature
         stable_contact_mu: f64,
+        /// Actuation delay of the robot stack, control periods (planned ahead over)
+        delay_periods: u32,
     }
 
     /// Terminal weight diag(Q) on the object pose `[x, y, θ]`

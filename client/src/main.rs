@@ -106,7 +106,9 @@ enum Command {
         #[arg(long, default_value = "physics")]
         plant: PlantKind,
         /// Pose noise, no twist, one period of delay and a box ±20 % off
-        /// in mass and friction (the bench's realistic rows).
+        /// in mass and friction (the bench's realistic rows). The session
+        /// plans with that delay (`mpc.delay_periods` 1) unless the
+        /// configuration sets it.
         #[arg(long)]
         realistic: bool,
         /// Configuration file (JSON: {"robot", "object", "mpc"}).
@@ -564,7 +566,7 @@ async fn run(command: Command, local: Option<String>) -> Result<bool, Failure> {
             conn,
         } => {
             let svg = (!no_svg).then_some(svg);
-            let config = load_config(config.as_ref())?;
+            let mut config = load_config(config.as_ref())?;
             let is_local = local.is_some();
             let address = local.or(server).expect("a server address");
             let plant_settings = if realistic {
@@ -572,6 +574,11 @@ async fn run(command: Command, local: Option<String>) -> Result<bool, Failure> {
             } else {
                 PlantSettings::nominal(plant)
             };
+            // The plant's actuation delay, as an integrator configures it
+            // for their robot, unless the configuration says otherwise.
+            let mpc = config.mpc.get_or_insert_with(Default::default);
+            mpc.delay_periods
+                .get_or_insert(plant_settings.sensing.delay_periods);
             demo(
                 address,
                 is_local,

@@ -250,6 +250,9 @@ pub struct Controller {
     templates: Arc<Mutex<Templates>>,
     /// Online friction adaptation, when on.
     friction: Option<FrictionEstimator>,
+    /// The commands of the last `mpc.delay_periods` steps, oldest first:
+    /// those still to be applied when the next observation arrives.
+    in_flight: std::collections::VecDeque<Command>,
 }
 
 /// How a pose goal is planned when routes are on
@@ -336,6 +339,7 @@ impl Controller {
             route: Route::Unplanned,
             templates: Arc::default(),
             friction,
+            in_flight: std::collections::VecDeque::new(),
         })
     }
 
@@ -474,6 +478,12 @@ impl Controller {
     /// One control step: plan from `state` towards the object goal
     /// `[x, y, θ]` and return the command to send now.
     pub fn step(&mut self, state: &State, goal: [f64; 3]) -> Result<StepOutput, ControllerError> {
+        let out = self.step_goal(state, goal)?;
+        self.sent(out.command);
+        Ok(out)
+    }
+
+    fn step_goal(&mut self, state: &State, goal: [f64; 3]) -> Result<StepOutput, ControllerError> {
         if self.config.mpc.route_speed > 0.0 {
             if let Some(out) = self.step_route(state, goal)? {
                 return Ok(out);
@@ -500,7 +510,51 @@ impl Controller {
         let weight = self.config.mpc.path_weight;
         let mut out = self.track(state, &path, status, weight, None)?;
         out.path = Some(status);
+        self.sent(out.command);
         Ok(out)
+    }
+
+    /// Tells the controller which commands were sent for the last
+    /// `mpc.delay_periods` periods, oldest first (the caller's record,
+    /// when it answered some periods itself, as a stop at the goal); by
+    /// default the controller keeps its own.
+    pub fn set_in_flight(&mut self, commands: &[Command]) {
+        let k = self.config.mpc.delay_periods;
+        self.in_flight.clear();
+        self.in_flight
+            .extend(commands[commands.len().saturating_sub(k)..].iter().copied());
+    }
+
+    /// Records the command of a step as sent.
+    fn sent(&mut self, command: Command) {
+        let k = self.config.mpc.delay_periods;
+        if k > 0 {
+            self.in_flight.push_back(command);
+            while self.in_flight.len() > k {
+                self.in_flight.pop_front();
+            }
+        }
+    }
+
+    /// The state `mpc.delay_periods` periods after the measured `state`,
+    /// when the command of this step will take effect: the model rolled on
+    /// under the commands in flight (a period whose command is not known,
+    /// before the first, holds the measured velocity, as a robot's velocity
+    /// loop does until a command arrives).
+    fn predict(&self, state: &State) -> State {
+        let k = self.config.mpc.delay_periods;
+        let model = self.solver.problem().model();
+        let (dt, substeps) = (self.config.mpc.dt, self.config.mpc.substeps);
+        let unknown = k.saturating_sub(self.in_flight.len());
+        let mut x = *state;
+        let held = Command {
+            v: state[ix::V],
+            omega: state[ix::OMEGA],
+        };
+        for c in std::iter::repeat_n(held, unknown).chain(self.in_flight.iter().copied()) {
+            x = model.track_velocity(&x, c.v, c.omega, dt, substeps);
+        }
+        x
     }
 
     /// A pose-goal step along a route
@@ -628,9 +682,11 @@ impl Controller {
             _ => f64::INFINITY,
         };
         let finish_factor = self.config.mpc.route_finish_factor;
+        let delay = self.config.mpc.delay_periods;
         let refs = self.solver.problem_mut().references_mut();
         for (i, r) in refs.iter_mut().enumerate() {
-            let s = status.progress + path.speed() * dt * (i + 1) as f64;
+            // The plan starts `delay_periods` after the measured box.
+            let s = status.progress + path.speed() * dt * (i + 1 + delay) as f64;
             *r = reference(s);
             if s > finish_from {
                 r.lateral_weight *= finish_factor;
@@ -639,7 +695,7 @@ impl Controller {
         }
         // The terminal goal: the last reference, or the end of a path that
         // holds it once the horizon reaches past it.
-        let s_end = status.progress + path.speed() * dt * n as f64;
+        let s_end = status.progress + path.speed() * dt * (n + delay) as f64;
         let last = refs[n - 1];
         let goal = if s_end <= length || run_through {
             [last.point[0], last.point[1], last.heading]
@@ -674,7 +730,7 @@ impl Controller {
         let margin_ms = STEP_MARGIN_MS.min(0.1 * budget_ms);
         let deadline = started + Duration::from_secs_f64((budget_ms - margin_ms) / 1e3);
         let friction_mu = self.adapt(state);
-        let (x0, adjustments) = self.adjust(state);
+        let (x0, adjustments) = self.adjust(&self.predict(state));
         if let Some(g) = self.goal.replace(goal) {
             if reset_on_goal_change && (g[0] - goal[0]).hypot(g[1] - goal[1]) > GOAL_CHANGE {
                 self.warm_source = None;
@@ -830,6 +886,7 @@ impl Controller {
             self.skipped += 1;
         }
         self.fall_back(&mut out);
+        self.sent(out.command);
         out
     }
 
@@ -1029,6 +1086,42 @@ mod tests {
         let out = on.step(&state, goal).unwrap();
         assert_eq!(out.friction_mu, Some(config.object.mu));
         assert_eq!(on.solver.problem().model().object.mu, config.object.mu);
+    }
+
+    #[test]
+    fn a_delayed_robot_is_planned_from_where_the_commands_in_flight_take_it() {
+        let mut config = Config::default();
+        config.mpc.delay_periods = 1;
+        let mut c = Controller::new(config.clone()).unwrap();
+        let model = config.model();
+        let (dt, substeps) = (config.mpc.dt, config.mpc.substeps);
+        let mut state: State = [0.0; NX];
+        state[ix::V] = 0.2;
+        state[ix::OMEGA] = -0.1;
+        // Before any command: the robot's velocity loop holds its velocity.
+        let held = model.track_velocity(&state, 0.2, -0.1, dt, substeps);
+        assert_eq!(c.predict(&state), held);
+        assert!(held[ix::X] > 0.015, "{held:?}");
+        // Only the last `delay_periods` commands are still in flight.
+        let older = Command { v: 0.3, omega: 0.5 };
+        let last = Command { v: 0.1, omega: 0.3 };
+        c.set_in_flight(&[older, last]);
+        assert_eq!(
+            c.predict(&state),
+            model.track_velocity(&state, last.v, last.omega, dt, substeps)
+        );
+        // A step's command is the next one in flight.
+        let out = c.step(&state, [1.5, 0.0, 0.0]).unwrap();
+        assert_eq!(
+            c.in_flight.iter().copied().collect::<Vec<_>>(),
+            [out.command]
+        );
+        // Without a delay the measured state is planned from as it is.
+        let mut none = Controller::new(Config::default()).unwrap();
+        none.set_in_flight(&[last]);
+        assert_eq!(none.predict(&state), state);
+        none.step(&state, [1.5, 0.0, 0.0]).unwrap();
+        assert!(none.in_flight.is_empty());
     }
 
     #[test]

@@ -192,6 +192,9 @@ pub fn config_from_proto(
             "mpc.route_finish_factor",
             m.route_finish_factor,
         )?;
+        if let Some(k) = m.delay_periods {
+            mpc.delay_periods = k as usize;
+        }
         mpc.min_push_force = opt_finite("mpc.min_push_force", m.min_push_force)?;
         if let Some(it) = m.max_iter {
             mpc.max_iter = it;
@@ -315,6 +318,7 @@ pub fn config_to_proto(c: &Config) -> pb::Config {
                 MpcMode::Stable => pb::MpcMode::Stable,
             } as i32,
             stable_contact_mu: Some(m.stable_contact_mu),
+            delay_periods: Some(m.delay_periods as u32),
         }),
         adaptation: Some(adaptation_to_proto(&c.adaptation)),
     }
@@ -827,6 +831,7 @@ mod tests {
                 // Stable mode refuses min_push_force: its mapping has its own test.
                 mode: pb::MpcMode::Free as i32,
                 stable_contact_mu: Some(0.4),
+                delay_periods: Some(2),
             }),
             adaptation: Some(pb::AdaptationSettings {
                 enabled: Some(true),
@@ -898,6 +903,7 @@ mod tests {
         assert_eq!((m.route_finish_length, m.route_finish_factor), (0.5, 2.0));
         assert_eq!(m.mode, MpcMode::Free);
         assert_eq!(m.stable_contact_mu, 0.4);
+        assert_eq!(m.delay_periods, 2);
     }
 
     #[test]
@@ -1126,6 +1132,13 @@ mod tests {
                     ..Default::default()
                 })),
                 "config.mpc.route_finish_factor",
+            ),
+            (
+                session(mpc(pb::MpcSettings {
+                    delay_periods: Some(6),
+                    ..Default::default()
+                })),
+                "config.mpc.delay_periods",
             ),
             (
                 session(mpc(pb::MpcSettings {

@@ -33,6 +33,8 @@ pub enum MpcMode {
 /// time a solver worker is held; ten seconds is far beyond any control
 /// loop and bounds what one request can take from the others.
 pub const MAX_DEADLINE_MS: f64 = 10_000.0;
+/// Longest actuation delay the controller predicts over, control periods.
+pub const MAX_DELAY_PERIODS: usize = 5;
 /// Most Ipopt iterations per solve a request may ask for.
 pub const MAX_ITER: u32 = 10_000;
 
@@ -133,6 +135,13 @@ pub struct MpcSettings {
     /// φ and d at their measured values and bounds the curvature as the
     /// contact friction allows (see `stable_contact_mu`).
     pub mode: MpcMode,
+    /// Control periods from an observation to the period in which the
+    /// command of its reply is applied, beyond the period itself (the
+    /// actuation delay of the robot stack): the controller plans from the
+    /// state predicted that many periods ahead under the commands already
+    /// sent, so the plan's first command is the one for when it takes
+    /// effect. Default 0. Range [0, 5].
+    pub delay_periods: usize,
     /// Stable mode only: the robot-box contact friction μ_c that bounds
     /// the path curvature of a sticking push, `κ ∈ [-μ_c / (s + μ_c d),
     /// μ_c / (s - μ_c d)]` with `s = depth/2 + radius` (server `ocp`
@@ -165,6 +174,7 @@ impl Default for MpcSettings {
             route_finish_factor: 3.0,
             mode: MpcMode::default(),
             stable_contact_mu: 0.1,
+            delay_periods: 0,
         }
     }
 }
@@ -236,6 +246,12 @@ impl MpcSettings {
             self.route_finish_factor,
             1.0,
             1000.0,
+        )?;
+        check_count(
+            "mpc.delay_periods",
+            self.delay_periods,
+            0,
+            MAX_DELAY_PERIODS,
         )?;
         check_range("mpc.stable_contact_mu", self.stable_contact_mu, 0.0, 2.0)
     }

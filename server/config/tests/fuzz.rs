@@ -152,7 +152,7 @@ fn mpc() -> impl Strategy<Value = pb::MpcSettings> {
             field(),
         ),
         (field(), field(), field(), enum_number(), field()),
-        (field(), field()),
+        (field(), field(), count()),
     )
         .prop_map(
             |(
@@ -168,7 +168,7 @@ fn mpc() -> impl Strategy<Value = pb::MpcSettings> {
                 ),
                 (phi_max_deg, d_margin, min_push_force, deadline_ms, max_iter, hessian, tol),
                 (route_speed, route_radius, route_weight, mode, stable_contact_mu),
-                (route_finish_length, route_finish_factor),
+                (route_finish_length, route_finish_factor, delay_periods),
             )| pb::MpcSettings {
                 horizon,
                 dt,
@@ -192,6 +192,7 @@ fn mpc() -> impl Strategy<Value = pb::MpcSettings> {
                 route_finish_factor,
                 mode,
                 stable_contact_mu,
+                delay_periods,
             },
         )
 }

@@ -69,6 +69,11 @@ pub struct Step {
     /// so time spent queued for the worker is taken from the solve.
     #[prost(uint64, tag = "5")]
     pub deadline_monotonic_ns: u64,
+    /// The commands the session sent for the last `mpc.delay_periods`
+    /// observations, oldest first, as `[v, ω]` pairs (its stops too, which
+    /// the worker never sees).
+    #[prost(double, repeated, tag = "6")]
+    pub in_flight: Vec<f64>,
     /// Follow the session's path instead of going to `goal`.
     #[prost(bool, tag = "30")]
     pub follow_path: bool,
@@ -283,6 +288,7 @@ mod tests {
                 goal: vec![1.0, 2.0, -0.1],
                 include_plan: true,
                 deadline_monotonic_ns: 123_456_789,
+                in_flight: vec![0.2, -0.1],
                 follow_path: true,
                 path: Some(pb::Path {
                     points: vec![pb::Waypoint {

@@ -20,6 +20,7 @@
 //! before each step and withdraws a step still waiting for its worker when
 //! the client leaves ([`super::pool`] drops it unsent).
 
+use std::collections::VecDeque;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
@@ -413,6 +414,9 @@ async fn process_loop(
     let mut worker_version: Option<u64> = None;
     let mut tracker = PathTracker::new();
     let mut tracked_version = 0u64;
+    // The commands of the last `mpc.delay_periods` replies, oldest first.
+    let delay = setup.config.mpc.delay_periods;
+    let mut in_flight: VecDeque<[f64; 2]> = VecDeque::with_capacity(delay + 1);
     loop {
         let next = loop {
             {
@@ -452,11 +456,17 @@ async fn process_loop(
         }
         let send_path = target.path.is_some() && worker_version != Some(target.version);
         let (mut reply, called_worker) = tokio::select! {
-            r = answer(ctx, setup, pin, &p, &target, &mut tracker, send_path, id) => r?,
+            r = answer(ctx, setup, pin, &p, &target, &mut tracker, send_path, &in_flight, id) => r?,
             _ = out.closed() => return Ok(replies),
         };
         if send_path && called_worker {
             worker_version = Some(target.version);
+        }
+        if delay > 0 {
+            in_flight.push_back([reply.v, reply.omega]);
+            if in_flight.len() > delay {
+                in_flight.pop_front();
+            }
         }
         reply.dropped_observations = lock(&inbox.slot).dropped;
         let server_time = p.received.elapsed();
@@ -503,6 +513,7 @@ async fn answer(
     target: &Target,
     tracker: &mut PathTracker,
     send_path: bool,
+    in_flight: &VecDeque<[f64; 2]>,
     id: u64,
 ) -> Result<(pb::ControlReply, bool), Status> {
     let object = p.observation.object;
@@ -559,6 +570,7 @@ async fn answer(
             goal: goal.to_vec(),
             include_plan: setup.settings.include_plan,
             deadline_monotonic_ns,
+            in_flight: in_flight.iter().flatten().copied().collect(),
             follow_path: target.path.is_some(),
             path: target
                 .path

@@ -16,7 +16,7 @@ use prost::Message;
 
 use super::protocol::{self as wire, request, response, FailureKind};
 use crate::cli::CliError;
-use crate::controller::{Controller, StepOutput};
+use crate::controller::{Command, Controller, StepOutput};
 use crate::template::Templates;
 use crate::Config;
 
@@ -36,10 +36,12 @@ struct Worker {
 const TEMPLATE_CONFIGS: usize = 8;
 
 /// The configuration as far as its OCP's solutions go: the deadline
-/// changes when a solve stops, not what it converges to.
+/// changes when a solve stops, not what it converges to, and the delay
+/// only which state it starts from.
 fn solution_config(config: &Config) -> Config {
     let mut c = config.clone();
     c.mpc.deadline_ms = 0.0;
+    c.mpc.delay_periods = 0;
     c
 }
 
@@ -160,6 +162,23 @@ impl Worker {
                 FailureKind::Internal,
                 "a path step for a session without a path",
             ));
+        }
+        if !s.in_flight.len().is_multiple_of(2) {
+            return Err(failure(
+                FailureKind::Internal,
+                "in_flight holds [v, omega] pairs",
+            ));
+        }
+        if controller.config().mpc.delay_periods > 0 {
+            let sent: Vec<Command> = s
+                .in_flight
+                .chunks_exact(2)
+                .map(|c| Command {
+                    v: c[0],
+                    omega: c[1],
+                })
+                .collect();
+            controller.set_in_flight(&sent);
         }
         let mut late = false;
         if s.deadline_monotonic_ns > 0 {
@@ -309,4 +328,55 @@ pub fn worker_main() -> Result<(), CliError> {
     }
     tracing::debug!(worker = %index, sessions = worker.sessions.len(), "solver worker exiting: stdin closed");
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn worker(delay_periods: usize) -> Worker {
+        let mut w = Worker {
+            sessions: HashMap::new(),
+            templates: Vec::new(),
+        };
+        let mut config = Config::default();
+        config.mpc.delay_periods = delay_periods;
+        // No deadline cuts a solve: the same problem gives the same plan.
+        config.mpc.deadline_ms = 10_000.0;
+        w.open(wire::Open {
+            session: 1,
+            config: Some(config.to_proto()),
+        })
+        .unwrap();
+        w
+    }
+
+    fn command(w: &mut Worker, in_flight: Vec<f64>) -> Result<[f64; 2], wire::Failure> {
+        let mut state = vec![0.0; 9];
+        state[3] = 0.1; // the robot moving on at 0.1 m/s
+        match w.step(wire::Step {
+            session: 1,
+            state,
+            goal: vec![1.5, 0.4, 0.0],
+            in_flight,
+            ..Default::default()
+        })? {
+            response::Body::Stepped(r) => Ok([r.v, r.omega]),
+            other => panic!("{other:?}"),
+        }
+    }
+
+    #[test]
+    fn a_step_plans_from_the_commands_the_session_says_are_in_flight() {
+        // With a delay, what is still to be applied changes the plan...
+        let stop = command(&mut worker(1), vec![0.0, 0.0]).unwrap();
+        let turn = command(&mut worker(1), vec![0.3, 0.5]).unwrap();
+        assert_ne!(stop, turn);
+        // ...without one, it is not used.
+        let a = command(&mut worker(0), vec![0.0, 0.0]).unwrap();
+        let b = command(&mut worker(0), vec![0.3, 0.5]).unwrap();
+        assert_eq!(a, b);
+        let e = command(&mut worker(1), vec![0.3]).unwrap_err();
+        assert_eq!(e.kind, FailureKind::Internal as i32, "{e:?}");
+    }
 }

@@ -23,7 +23,8 @@ The JSON configuration schema is the proto's own field names:
 "stage_position_weight", "phi_max_deg", "d_margin", "min_push_force",
 "deadline_ms", "max_iter", "hessian", "tol", "path_weight",
 "path_lag_fraction", "route_speed", "route_radius", "route_weight",
-"route_finish_length", "route_finish_factor", "mode", "stable_contact_mu"},
+"route_finish_length", "route_finish_factor", "mode", "stable_contact_mu",
+"delay_periods"},
 "adaptation": {"enabled", "window", "min_samples", "segment", "min_speed",
 "min_scale", "max_scale", "noise_m", "prior_fraction"}}``, every field optional
 (``"mode"`` is ``"free"`` or ``"stable"``, the stable-pushing baseline;
