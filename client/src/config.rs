@@ -139,6 +139,8 @@ impl MpcBuilder {
         stable_contact_mu: f64,
         /// Actuation delay of the robot stack, control periods (planned ahead over)
         delay_periods: u32,
+        /// Estimate the actuation delay online, starting from `delay_periods`
+        estimate_delay: bool,
     }
 
     /// Terminal weight diag(Q) on the object pose `[x, y, θ]`

@@ -106,9 +106,7 @@ enum Command {
         #[arg(long, default_value = "physics")]
         plant: PlantKind,
         /// Pose noise, no twist, one period of delay and a box ±20 % off
-        /// in mass and friction (the bench's realistic rows). The session
-        /// plans with that delay (`mpc.delay_periods` 1) unless the
-        /// configuration sets it.
+        /// in mass and friction (the bench's realistic rows).
         #[arg(long)]
         realistic: bool,
         /// Configuration file (JSON: {"robot", "object", "mpc"}).
@@ -475,6 +473,19 @@ async fn demo(
         outcome.dropped(),
         outcome.reconnects
     );
+    // The delay the last solved step planned for (stops carry none).
+    if let Some(r) = outcome
+        .steps
+        .iter()
+        .rev()
+        .map(|s| &s.reply)
+        .find(|r| r.source != pb::CommandSource::Stop as i32)
+    {
+        println!(
+            "actuation delay planned for: {} period(s) (mpc.delay_periods, estimated online unless mpc.estimate_delay is false)",
+            r.delay_periods
+        );
+    }
     let lateral = outcome.lateral_error();
     if let Some((rmse, max)) = lateral {
         println!("lateral error to the path: RMSE {rmse:.3} m, max {max:.3} m");
@@ -566,7 +577,7 @@ async fn run(command: Command, local: Option<String>) -> Result<bool, Failure> {
             conn,
         } => {
             let svg = (!no_svg).then_some(svg);
-            let mut config = load_config(config.as_ref())?;
+            let config = load_config(config.as_ref())?;
             let is_local = local.is_some();
             let address = local.or(server).expect("a server address");
             let plant_settings = if realistic {
@@ -574,11 +585,6 @@ async fn run(command: Command, local: Option<String>) -> Result<bool, Failure> {
             } else {
                 PlantSettings::nominal(plant)
             };
-            // The plant's actuation delay, as an integrator configures it
-            // for their robot, unless the configuration says otherwise.
-            let mpc = config.mpc.get_or_insert_with(Default::default);
-            mpc.delay_periods
-                .get_or_insert(plant_settings.sensing.delay_periods);
             demo(
                 address,
                 is_local,

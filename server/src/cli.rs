@@ -3,7 +3,6 @@
 //! input is one line on stderr naming the field, with exit code 2.
 
 use std::io::Read;
-use std::sync::Arc;
 use std::time::Duration;
 
 use freepush_config::ProtoDefaults;
@@ -242,6 +241,9 @@ pub struct ScenarioReport {
     /// With online friction adaptation on: the controller's estimate of
     /// μ_g at the last step (null when off).
     pub friction_mu_estimate: Option<f64>,
+    /// The actuation delay the last step planned for, periods (the online
+    /// estimate with `mpc.estimate_delay`).
+    pub delay_periods: usize,
 }
 
 #[derive(Serialize)]
@@ -297,6 +299,7 @@ pub fn report_of(
         box_travel_m: out.box_travel(),
         plant_mu,
         friction_mu_estimate: out.steps.last().and_then(|s| s.output.friction_mu),
+        delay_periods: out.steps.last().map_or(0, |s| s.output.delay_periods),
         final_error_m: out.final_error,
         sim_time_s: out.sim_time,
         time_ratio: out.sim_time / (distance / v_max),
@@ -378,10 +381,6 @@ fn select_scenarios(config: &Config, names: &[String]) -> Result<Vec<Scenario>, 
 pub struct Row {
     pub plant: PlantKind,
     pub realistic: bool,
-    /// Whether the controller plans with the row's actuation delay
-    /// (`mpc.delay_periods` set to it, as an integrator configures it for
-    /// their robot) instead of the configuration's.
-    pub compensate: bool,
 }
 
 impl Row {
@@ -420,25 +419,14 @@ impl Row {
         }
     }
 
-    /// The controller's configuration on this row: `config`, planning
-    /// with the row's actuation delay when it compensates for it.
-    pub fn controller_config(&self, config: &Config) -> Config {
-        let mut c = config.clone();
-        if self.compensate {
-            c.mpc.delay_periods = self.settings(0).sensing.delay_periods as usize;
-        }
-        c
-    }
-
     /// The true box's floor friction in scenario number `index`.
     fn plant_mu(&self, config: &Config, index: usize) -> f64 {
         self.settings(index).mismatch.apply(&config.object).mu
     }
 }
 
-/// Rows of `bench`: every plant asked for, each nominal and realistic;
-/// `compensate` as in [`Row::compensate`].
-pub fn rows(plants: &[PlantKind], realistic: Option<bool>, compensate: bool) -> Vec<Row> {
+/// Rows of `bench`: every plant asked for, each nominal and realistic.
+pub fn rows(plants: &[PlantKind], realistic: Option<bool>) -> Vec<Row> {
     let mut out = Vec::new();
     for &plant in plants {
         for r in [false, true] {
@@ -446,7 +434,6 @@ pub fn rows(plants: &[PlantKind], realistic: Option<bool>, compensate: bool) -> 
                 out.push(Row {
                     plant,
                     realistic: r,
-                    compensate,
                 });
             }
         }
@@ -482,19 +469,10 @@ pub fn bench(
         config
             .validate()
             .map_err(|e| CliError::Input(format!("--mode {}: {e}", mode_name(mode))))?;
-        // One controller per row (each row's delay), sharing the templates
-        // of one configuration's OCP.
-        let mut shared = None;
+        let mut controller =
+            Controller::new(config.clone()).map_err(|e| CliError::Runtime(e.to_string()))?;
+        controller.use_templates(templates);
         for row in rows {
-            let mut controller = Controller::new(row.controller_config(&config))
-                .map_err(|e| CliError::Runtime(e.to_string()))?;
-            match &shared {
-                Some(t) => controller.share_templates(Arc::clone(t)),
-                None => {
-                    controller.use_templates(templates);
-                    shared = Some(controller.templates_handle());
-                }
-            }
             for (index, scenario) in scenarios.iter().enumerate() {
                 if !json {
                     eprintln!(
@@ -609,8 +587,8 @@ pub fn bench(
 pub fn demo(config: Config, row: &Row, scenario: &str) -> Result<bool, CliError> {
     let scenario = select_scenarios(&config, &[scenario.to_string()])?.remove(0);
     let mut plant = row.plant(&config, &scenario, 0)?;
-    let mut controller = Controller::new(row.controller_config(&config))
-        .map_err(|e| CliError::Runtime(e.to_string()))?;
+    let mut controller =
+        Controller::new(config.clone()).map_err(|e| CliError::Runtime(e.to_string()))?;
     println!(
         "demo `{}` on the {} plant ({}): push the {:.3} x {:.3} m box to ({:.2}, {:.2}); MPC N = {}, dt = {} s",
         scenario.name,
@@ -623,10 +601,6 @@ pub fn demo(config: Config, row: &Row, scenario: &str) -> Result<bool, CliError>
         config.mpc.horizon,
         config.mpc.dt
     );
-    let delay = controller.config().mpc.delay_periods;
-    if delay > 0 {
-        println!("the robot applies each command {delay} period(s) late; the controller plans from the state predicted for then (mpc.delay_periods)");
-    }
     let limits = RunLimits::default();
     let steps_per_report = (1.0 / config.mpc.dt).round().max(1.0) as usize;
     let out = run(&mut controller, plant.as_mut(), &scenario, limits, |r, error| {
@@ -674,6 +648,10 @@ pub fn demo(config: Config, row: &Row, scenario: &str) -> Result<bool, CliError>
     if let (Some(rmse), Some(max)) = (report.lateral_rmse_m, report.lateral_max_m) {
         println!("lateral error to the path: RMSE {rmse:.3} m, max {max:.3} m");
     }
+    println!(
+        "actuation delay planned for: {} period(s) (mpc.delay_periods, estimated online unless mpc.estimate_delay is false)",
+        report.delay_periods
+    );
     Ok(out.reached)
 }
 
@@ -725,7 +703,7 @@ mod tests {
 
     #[test]
     fn rows_cover_each_plant_nominal_then_realistic() {
-        let r = rows(&[PlantKind::Physics, PlantKind::Model], None, true);
+        let r = rows(&[PlantKind::Physics, PlantKind::Model], None);
         let names: Vec<_> = r.iter().map(|r| (r.plant.as_str(), r.rows())).collect();
         assert_eq!(
             names,
@@ -736,19 +714,6 @@ mod tests {
                 ("model", "realistic")
             ]
         );
-        assert_eq!(rows(&[PlantKind::Model], Some(true), true).len(), 1);
-    }
-
-    #[test]
-    fn realistic_rows_plan_with_their_delay_unless_told_otherwise() {
-        let config = Config::default();
-        let delays = |compensate| -> Vec<usize> {
-            rows(&[PlantKind::Physics], None, compensate)
-                .iter()
-                .map(|r| r.controller_config(&config).mpc.delay_periods)
-                .collect()
-        };
-        assert_eq!(delays(true), [0, 1]);
-        assert_eq!(delays(false), [0, 0]);
+        assert_eq!(rows(&[PlantKind::Model], Some(true)).len(), 1);
     }
 }

@@ -45,7 +45,8 @@ use freepush_model::state::{ix, STATE_NAMES};
 use freepush_model::{Control, State, NU, NX};
 
 use crate::adapt::FrictionEstimator;
-use crate::config::{Config, HessianStrategy};
+use crate::config::{Config, HessianStrategy, MAX_DELAY_PERIODS};
+use crate::delay::DelayEstimator;
 use crate::ocp::{u_index, x_index, PushProblem, Reference, BLOCK};
 use crate::template::{Key, Templates};
 
@@ -209,6 +210,9 @@ pub struct StepOutput {
     pub adjustments: Vec<Adjustment>,
     /// Path steps: where the planned-from box is on the path.
     pub path: Option<PathStatus>,
+    /// The actuation delay the plan was made for, control periods (the
+    /// online estimate with `mpc.estimate_delay`).
+    pub delay_periods: usize,
     /// With online friction adaptation on: the floor friction μ_g this
     /// step planned with (the estimate after observing its state).
     pub friction_mu: Option<f64>,
@@ -250,9 +254,12 @@ pub struct Controller {
     templates: Arc<Mutex<Templates>>,
     /// Online friction adaptation, when on.
     friction: Option<FrictionEstimator>,
-    /// The commands of the last `mpc.delay_periods` steps, oldest first:
-    /// those still to be applied when the next observation arrives.
+    /// The commands of the last [`MAX_DELAY_PERIODS`] steps, oldest first:
+    /// the last `delay` of them are still to be applied when the next
+    /// observation arrives.
     in_flight: std::collections::VecDeque<Command>,
+    /// The online delay estimate, with `mpc.estimate_delay`.
+    delay_estimator: Option<DelayEstimator>,
 }
 
 /// How a pose goal is planned when routes are on
@@ -315,6 +322,7 @@ impl Controller {
         let problem = PushProblem::new(&config);
         let solver = Solver::new(problem, &ipopt_options(&config))?;
         let n = BLOCK * config.mpc.horizon;
+        let (config_estimate, prior_delay) = (config.mpc.estimate_delay, config.mpc.delay_periods);
         let friction = config.adaptation.enabled.then(|| {
             FrictionEstimator::new(
                 config.adaptation,
@@ -340,6 +348,7 @@ impl Controller {
             templates: Arc::default(),
             friction,
             in_flight: std::collections::VecDeque::new(),
+            delay_estimator: config_estimate.then(|| DelayEstimator::new(prior_delay)),
         })
     }
 
@@ -478,8 +487,9 @@ impl Controller {
     /// One control step: plan from `state` towards the object goal
     /// `[x, y, θ]` and return the command to send now.
     pub fn step(&mut self, state: &State, goal: [f64; 3]) -> Result<StepOutput, ControllerError> {
-        let out = self.step_goal(state, goal)?;
-        self.sent(out.command);
+        self.observe_delay(state);
+        let mut out = self.step_goal(state, goal)?;
+        self.sent(&mut out);
         Ok(out)
     }
 
@@ -507,51 +517,78 @@ impl Controller {
         let path = path.clone();
         let object = self.solver.problem().model().object_pose(state);
         let status = tracker.observe(&path, [object[0], object[1]]);
+        self.observe_delay(state);
         let weight = self.config.mpc.path_weight;
         let mut out = self.track(state, &path, status, weight, None)?;
         out.path = Some(status);
-        self.sent(out.command);
+        self.sent(&mut out);
         Ok(out)
     }
 
-    /// Tells the controller which commands were sent for the last
-    /// `mpc.delay_periods` periods, oldest first (the caller's record,
-    /// when it answered some periods itself, as a stop at the goal); by
+    /// Tells the controller which commands were sent for the last periods
+    /// (up to [`MAX_DELAY_PERIODS`], oldest first): the caller's record,
+    /// when it answered some periods itself, as a stop at the goal. By
     /// default the controller keeps its own.
     pub fn set_in_flight(&mut self, commands: &[Command]) {
-        let k = self.config.mpc.delay_periods;
+        let recent = &commands[commands.len().saturating_sub(MAX_DELAY_PERIODS)..];
         self.in_flight.clear();
-        self.in_flight
-            .extend(commands[commands.len().saturating_sub(k)..].iter().copied());
-    }
-
-    /// Records the command of a step as sent.
-    fn sent(&mut self, command: Command) {
-        let k = self.config.mpc.delay_periods;
-        if k > 0 {
-            self.in_flight.push_back(command);
-            while self.in_flight.len() > k {
-                self.in_flight.pop_front();
-            }
+        self.in_flight.extend(recent.iter().copied());
+        if let Some(e) = &mut self.delay_estimator {
+            let pairs: Vec<[f64; 2]> = recent.iter().map(|c| [c.v, c.omega]).collect();
+            e.correct_recent(&pairs);
         }
     }
 
-    /// The state `mpc.delay_periods` periods after the measured `state`,
-    /// when the command of this step will take effect: the model rolled on
-    /// under the commands in flight (a period whose command is not known,
-    /// before the first, holds the measured velocity, as a robot's velocity
-    /// loop does until a command arrives).
+    /// The actuation delay planned for, periods: the estimate, or the
+    /// configured `mpc.delay_periods`.
+    pub fn delay_periods(&self) -> usize {
+        self.delay_estimator
+            .as_ref()
+            .map_or(self.config.mpc.delay_periods, DelayEstimator::delay)
+    }
+
+    /// The robot velocity a step's observation reports, for the delay
+    /// estimate (before the step plans).
+    fn observe_delay(&mut self, state: &State) {
+        if let Some(e) = &mut self.delay_estimator {
+            e.observe(state[ix::V], state[ix::OMEGA]);
+        }
+    }
+
+    /// Records the command of a step as sent, and the delay it was
+    /// planned for.
+    fn sent(&mut self, out: &mut StepOutput) {
+        let command = out.command;
+        out.delay_periods = self.delay_periods();
+        if let Some(e) = &mut self.delay_estimator {
+            e.sent(command.v, command.omega);
+        }
+        self.in_flight.push_back(command);
+        while self.in_flight.len() > MAX_DELAY_PERIODS {
+            self.in_flight.pop_front();
+        }
+    }
+
+    /// The state [`Controller::delay_periods`] periods after the measured
+    /// `state`, when the command of this step will take effect: the model
+    /// rolled on under the commands in flight (a period whose command is
+    /// not known, before the first, holds the measured velocity, as a
+    /// robot's velocity loop does until a command arrives).
     fn predict(&self, state: &State) -> State {
-        let k = self.config.mpc.delay_periods;
+        let k = self.delay_periods();
         let model = self.solver.problem().model();
         let (dt, substeps) = (self.config.mpc.dt, self.config.mpc.substeps);
-        let unknown = k.saturating_sub(self.in_flight.len());
+        let known = k.min(self.in_flight.len());
         let mut x = *state;
         let held = Command {
             v: state[ix::V],
             omega: state[ix::OMEGA],
         };
-        for c in std::iter::repeat_n(held, unknown).chain(self.in_flight.iter().copied()) {
+        let in_flight = self
+            .in_flight
+            .range(self.in_flight.len() - known..)
+            .copied();
+        for c in std::iter::repeat_n(held, k - known).chain(in_flight) {
             x = model.track_velocity(&x, c.v, c.omega, dt, substeps);
         }
         x
@@ -682,7 +719,7 @@ impl Controller {
             _ => f64::INFINITY,
         };
         let finish_factor = self.config.mpc.route_finish_factor;
-        let delay = self.config.mpc.delay_periods;
+        let delay = self.delay_periods();
         let refs = self.solver.problem_mut().references_mut();
         for (i, r) in refs.iter_mut().enumerate() {
             // The plan starts `delay_periods` after the measured box.
@@ -829,6 +866,7 @@ impl Controller {
             adjustments,
             path: None,
             friction_mu,
+            delay_periods: 0,
         };
         if let Some((report, solution)) = attempts.best {
             let plan = self.plan_of(&solution.x);
@@ -863,6 +901,7 @@ impl Controller {
     /// next step, or a stop. A cut solve would only degrade the warm start;
     /// skipping keeps it, and the next solve shifts it by the skipped steps.
     pub fn skip(&mut self, state: &State) -> StepOutput {
+        self.observe_delay(state);
         let friction_mu = self.adapt(state);
         let (_, adjustments) = self.adjust(state);
         let mut out = StepOutput {
@@ -881,12 +920,13 @@ impl Controller {
             adjustments,
             path: None,
             friction_mu,
+            delay_periods: 0,
         };
         if self.warm_source.is_some() {
             self.skipped += 1;
         }
         self.fall_back(&mut out);
-        self.sent(out.command);
+        self.sent(&mut out);
         out
     }
 
@@ -1092,6 +1132,7 @@ mod tests {
     fn a_delayed_robot_is_planned_from_where_the_commands_in_flight_take_it() {
         let mut config = Config::default();
         config.mpc.delay_periods = 1;
+        config.mpc.estimate_delay = false;
         let mut c = Controller::new(config.clone()).unwrap();
         let model = config.model();
         let (dt, substeps) = (config.mpc.dt, config.mpc.substeps);
@@ -1112,16 +1153,43 @@ mod tests {
         );
         // A step's command is the next one in flight.
         let out = c.step(&state, [1.5, 0.0, 0.0]).unwrap();
+        assert_eq!(out.delay_periods, 1);
+        assert_eq!(c.in_flight.back(), Some(&out.command));
         assert_eq!(
-            c.in_flight.iter().copied().collect::<Vec<_>>(),
-            [out.command]
+            c.predict(&state),
+            model.track_velocity(&state, out.command.v, out.command.omega, dt, substeps)
         );
         // Without a delay the measured state is planned from as it is.
-        let mut none = Controller::new(Config::default()).unwrap();
+        config.mpc.delay_periods = 0;
+        let mut none = Controller::new(config).unwrap();
         none.set_in_flight(&[last]);
         assert_eq!(none.predict(&state), state);
-        none.step(&state, [1.5, 0.0, 0.0]).unwrap();
-        assert!(none.in_flight.is_empty());
+        assert_eq!(none.step(&state, [1.5, 0.0, 0.0]).unwrap().delay_periods, 0);
+    }
+
+    #[test]
+    fn the_delay_is_planned_for_as_estimated() {
+        let mut c = Controller::new(Config::default()).unwrap();
+        assert_eq!(c.delay_periods(), 0);
+        // A robot whose velocity reports lag the commands by two periods.
+        let command = |k: usize| Command {
+            v: 0.15 + 0.1 * (k as f64 * 0.4).sin(),
+            omega: 0.4 * (k as f64 * 0.3).cos(),
+        };
+        let mut sent = Vec::new();
+        for k in 0..crate::delay::WINDOW + 10 {
+            let applied = k.checked_sub(3).map_or(Command::default(), command);
+            let mut state: State = [0.0; NX];
+            state[ix::V] = applied.v;
+            state[ix::OMEGA] = applied.omega;
+            // The estimate is fed the commands the caller sent, not the
+            // controller's own (a session's record overrides them).
+            c.set_in_flight(&sent);
+            c.skip(&state);
+            sent.push(command(k));
+        }
+        c.set_in_flight(&sent);
+        assert_eq!(c.delay_periods(), 2);
     }
 
     #[test]

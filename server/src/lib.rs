@@ -6,6 +6,7 @@
 pub use freepush_config as config;
 pub mod adapt;
 pub mod controller;
+pub mod delay;
 pub mod error;
 pub mod ocp;
 pub mod sim;

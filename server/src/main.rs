@@ -66,11 +66,6 @@ enum Command {
         /// an earlier scenario's cold start (the controller's default).
         #[arg(long)]
         no_templates: bool,
-        /// Plan with the configuration's `mpc.delay_periods` on every row
-        /// instead of the row's actuation delay (realistic rows: 1 period;
-        /// what an integrator configures for their robot).
-        #[arg(long)]
-        config_delay: bool,
     },
     /// One closed-loop push in-process, with progress and the outcome.
     Demo {
@@ -87,10 +82,6 @@ enum Command {
         /// Configuration file (JSON).
         #[arg(long)]
         config: Option<PathBuf>,
-        /// Plan with the configuration's `mpc.delay_periods` instead of the
-        /// plant's actuation delay (realistic: 1 period).
-        #[arg(long)]
-        config_delay: bool,
     },
     /// Internal: a solver worker process speaking the worker protocol on stdin/stdout.
     #[command(hide = true)]
@@ -116,14 +107,13 @@ fn run(cli: Cli) -> Result<bool, CliError> {
             goal_tolerance,
             time_limit,
             no_templates,
-            config_delay,
         }) => {
             let plants = if plants.is_empty() {
                 PlantKind::ALL.to_vec()
             } else {
                 plants
             };
-            let rows = cli::rows(&plants, rows.map(|r| r == "realistic"), !config_delay);
+            let rows = cli::rows(&plants, rows.map(|r| r == "realistic"));
             // The range of a session's goal_tolerance; an hour of simulated time.
             check_range("--goal-tolerance", goal_tolerance, 0.001, 10.0)
                 .and_then(|()| check_range("--time-limit", time_limit, 0.1, 3600.0))
@@ -154,14 +144,9 @@ fn run(cli: Cli) -> Result<bool, CliError> {
             config,
             plant,
             realistic,
-            config_delay,
         }) => cli::demo(
             cli::load_config(config.as_deref())?,
-            &cli::Row {
-                plant,
-                realistic,
-                compensate: !config_delay,
-            },
+            &cli::Row { plant, realistic },
             &scenario,
         ),
     }

@@ -104,6 +104,55 @@ async fn replies_carry_the_friction_estimate_when_adapting() {
     );
 }
 
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_robot_that_applies_commands_late_is_planned_for_the_delay_estimated() {
+    let server = Server::start(&[]);
+    let client = server.client().await;
+    let config = pb::Config::default();
+    let c = freepush_e2e::effective(&config);
+    // A robot whose velocity loop takes each command two periods late.
+    let settings = freepush_plant::PlantSettings {
+        kind: freepush_plant::PlantKind::Model,
+        sensing: freepush_plant::SensingSettings {
+            delay_periods: 2,
+            ..Default::default()
+        },
+        ..Default::default()
+    };
+    let mut plant = settings
+        .build(&c.robot, &c.object, &START, c.mpc.dt)
+        .unwrap();
+    let goal = goal_ahead(&config, 1.5, 45.0);
+    let mut session = client
+        .session(session_config(&config, goal, "e2e delayed robot"))
+        .await
+        .unwrap();
+    let options = LoopOptions {
+        time_limit: 8.0,
+        tolerance: 0.05,
+        ..Default::default()
+    };
+    let out =
+        freepush_client::closed_loop::run(&mut session, plant.as_mut(), goal, options, |_| {})
+            .await
+            .unwrap();
+    session.finish().await.unwrap();
+    let delays: Vec<u32> = out
+        .steps
+        .iter()
+        .filter(|s| s.reply.source == pb::CommandSource::Plan as i32)
+        .map(|s| s.reply.delay_periods)
+        .collect();
+    // The configured 0 until a window of velocities has been compared with
+    // the commands, then the robot's 2, and it stays there.
+    assert_eq!(delays.first(), Some(&0), "{delays:?}");
+    let found = delays
+        .iter()
+        .position(|&d| d == 2)
+        .expect("the delay found");
+    assert!(delays[found..].iter().all(|&d| d == 2), "{delays:?}");
+}
+
 /// `steps` lock-step exchanges of a push at `bearing_deg`; the commands.
 async fn commands(
     client: &Client,

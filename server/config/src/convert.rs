@@ -195,6 +195,9 @@ pub fn config_from_proto(
         if let Some(k) = m.delay_periods {
             mpc.delay_periods = k as usize;
         }
+        if let Some(e) = m.estimate_delay {
+            mpc.estimate_delay = e;
+        }
         mpc.min_push_force = opt_finite("mpc.min_push_force", m.min_push_force)?;
         if let Some(it) = m.max_iter {
             mpc.max_iter = it;
@@ -319,6 +322,7 @@ pub fn config_to_proto(c: &Config) -> pb::Config {
             } as i32,
             stable_contact_mu: Some(m.stable_contact_mu),
             delay_periods: Some(m.delay_periods as u32),
+            estimate_delay: Some(m.estimate_delay),
         }),
         adaptation: Some(adaptation_to_proto(&c.adaptation)),
     }
@@ -832,6 +836,7 @@ mod tests {
                 mode: pb::MpcMode::Free as i32,
                 stable_contact_mu: Some(0.4),
                 delay_periods: Some(2),
+                estimate_delay: Some(false),
             }),
             adaptation: Some(pb::AdaptationSettings {
                 enabled: Some(true),
@@ -903,7 +908,7 @@ mod tests {
         assert_eq!((m.route_finish_length, m.route_finish_factor), (0.5, 2.0));
         assert_eq!(m.mode, MpcMode::Free);
         assert_eq!(m.stable_contact_mu, 0.4);
-        assert_eq!(m.delay_periods, 2);
+        assert_eq!((m.delay_periods, m.estimate_delay), (2, false));
     }
 
     #[test]

@@ -140,8 +140,15 @@ pub struct MpcSettings {
     /// actuation delay of the robot stack): the controller plans from the
     /// state predicted that many periods ahead under the commands already
     /// sent, so the plan's first command is the one for when it takes
-    /// effect. Default 0. Range [0, 5].
+    /// effect. With `estimate_delay` on, where the estimate starts.
+    /// Default 0. Range [0, 5].
     pub delay_periods: usize,
+    /// Estimate the actuation delay online from the robot velocities the
+    /// observations report against the commands sent, and plan with the
+    /// estimate (server `delay` module). Default true: on the physics plant
+    /// it found the realistic rows' one period and the nominal rows' none
+    /// (BENCHMARKS.md section 4, "Actuation delay").
+    pub estimate_delay: bool,
     /// Stable mode only: the robot-box contact friction μ_c that bounds
     /// the path curvature of a sticking push, `κ ∈ [-μ_c / (s + μ_c d),
     /// μ_c / (s - μ_c d)]` with `s = depth/2 + radius` (server `ocp`
@@ -175,6 +182,7 @@ impl Default for MpcSettings {
             mode: MpcMode::default(),
             stable_contact_mu: 0.1,
             delay_periods: 0,
+            estimate_delay: true,
         }
     }
 }

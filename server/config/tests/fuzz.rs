@@ -152,7 +152,12 @@ fn mpc() -> impl Strategy<Value = pb::MpcSettings> {
             field(),
         ),
         (field(), field(), field(), enum_number(), field()),
-        (field(), field(), count()),
+        (
+            field(),
+            field(),
+            count(),
+            proptest::option::of(any::<bool>()),
+        ),
     )
         .prop_map(
             |(
@@ -168,7 +173,7 @@ fn mpc() -> impl Strategy<Value = pb::MpcSettings> {
                 ),
                 (phi_max_deg, d_margin, min_push_force, deadline_ms, max_iter, hessian, tol),
                 (route_speed, route_radius, route_weight, mode, stable_contact_mu),
-                (route_finish_length, route_finish_factor, delay_periods),
+                (route_finish_length, route_finish_factor, delay_periods, estimate_delay),
             )| pb::MpcSettings {
                 horizon,
                 dt,
@@ -193,6 +198,7 @@ fn mpc() -> impl Strategy<Value = pb::MpcSettings> {
                 mode,
                 stable_contact_mu,
                 delay_periods,
+                estimate_delay,
             },
         )
 }

@@ -69,9 +69,9 @@ pub struct Step {
     /// so time spent queued for the worker is taken from the solve.
     #[prost(uint64, tag = "5")]
     pub deadline_monotonic_ns: u64,
-    /// The commands the session sent for the last `mpc.delay_periods`
-    /// observations, oldest first, as `[v, ω]` pairs (its stops too, which
-    /// the worker never sees).
+    /// The commands the session sent for its last observations (up to
+    /// `MAX_DELAY_PERIODS`), oldest first, as `[v, ω]` pairs (its stops
+    /// too, which the worker never sees).
     #[prost(double, repeated, tag = "6")]
     pub in_flight: Vec<f64>,
     /// Follow the session's path instead of going to `goal`.
@@ -197,6 +197,9 @@ pub struct StepResult {
     /// is on (0 when off).
     #[prost(double, tag = "15")]
     pub friction_mu_estimate: f64,
+    /// The actuation delay the plan was made for, periods.
+    #[prost(uint32, tag = "16")]
+    pub delay_periods: u32,
 }
 
 #[derive(Clone, Copy, PartialEq, Eq, Debug, prost::Enumeration)]

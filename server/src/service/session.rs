@@ -414,9 +414,10 @@ async fn process_loop(
     let mut worker_version: Option<u64> = None;
     let mut tracker = PathTracker::new();
     let mut tracked_version = 0u64;
-    // The commands of the last `mpc.delay_periods` replies, oldest first.
-    let delay = setup.config.mpc.delay_periods;
-    let mut in_flight: VecDeque<[f64; 2]> = VecDeque::with_capacity(delay + 1);
+    // The commands of the last replies, oldest first: the worker plans
+    // from where those still in flight take the robot.
+    let keep = freepush_config::MAX_DELAY_PERIODS;
+    let mut in_flight: VecDeque<[f64; 2]> = VecDeque::with_capacity(keep + 1);
     loop {
         let next = loop {
             {
@@ -462,11 +463,9 @@ async fn process_loop(
         if send_path && called_worker {
             worker_version = Some(target.version);
         }
-        if delay > 0 {
-            in_flight.push_back([reply.v, reply.omega]);
-            if in_flight.len() > delay {
-                in_flight.pop_front();
-            }
+        in_flight.push_back([reply.v, reply.omega]);
+        if in_flight.len() > keep {
+            in_flight.pop_front();
         }
         reply.dropped_observations = lock(&inbox.slot).dropped;
         let server_time = p.received.elapsed();
@@ -598,6 +597,7 @@ async fn answer(
     reply.push_force = r.push_force;
     reply.stalled = r.stalled;
     reply.friction_mu_estimate = r.friction_mu_estimate;
+    reply.delay_periods = r.delay_periods;
     reply.adjusted_fields = r.adjustments.into_iter().map(|a| a.field).collect();
     reply.plan = r.plan;
     Ok((reply, true))

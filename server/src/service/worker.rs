@@ -101,6 +101,7 @@ fn step_result(out: &StepOutput, include_plan: bool) -> wire::StepResult {
         handle_time_ns: 0,
         stalled: out.stalled,
         friction_mu_estimate: out.friction_mu.unwrap_or(0.0),
+        delay_periods: out.delay_periods as u32,
     }
 }
 
@@ -169,7 +170,7 @@ impl Worker {
                 "in_flight holds [v, omega] pairs",
             ));
         }
-        if controller.config().mpc.delay_periods > 0 {
+        if !s.in_flight.is_empty() {
             let sent: Vec<Command> = s
                 .in_flight
                 .chunks_exact(2)

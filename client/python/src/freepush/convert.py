@@ -24,12 +24,14 @@ The JSON configuration schema is the proto's own field names:
 "deadline_ms", "max_iter", "hessian", "tol", "path_weight",
 "path_lag_fraction", "route_speed", "route_radius", "route_weight",
 "route_finish_length", "route_finish_factor", "mode", "stable_contact_mu",
-"delay_periods"},
+"delay_periods", "estimate_delay"},
 "adaptation": {"enabled", "window", "min_samples", "segment", "min_speed",
 "min_scale", "max_scale", "noise_m", "prior_fraction"}}``, every field optional
 (``"mode"`` is ``"free"`` or ``"stable"``, the stable-pushing baseline;
 ``"adaptation"`` is online friction adaptation, whose estimate replies carry
-as ``friction_mu_estimate``).
+as ``friction_mu_estimate``; ``"delay_periods"`` and ``"estimate_delay"`` are
+the robot's actuation delay, estimated online by default, which replies
+carry as ``delay_periods``).
 """
 
 from __future__ import annotations

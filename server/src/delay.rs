@@ -1,0 +1,193 @@
+//! Online estimation of the robot stack's actuation delay (in control
+//! periods) from the robot velocities it reports against the commands sent.
+//!
+//! The robot's velocity loop reaches a command by the end of the period in
+//! which it is applied (MODEL.md section 5), so the velocity measured with
+//! observation `k` is the command applied during the period before it:
+//! `c[k-1-L]` for a delay of `L` periods. Over a sliding window the
+//! estimator scores each `L` in `[0, MAX_DELAY_PERIODS]` by the squared
+//! difference of the measured velocities and the commands `L` periods
+//! older (ω weighted by a length, so both are speeds), and moves to the
+//! best-scoring `L` only when it explains the window clearly better than
+//! the current one: while commands hardly change, every delay fits alike
+//! and the estimate stays where it is.
+//!
+//! It assumes one observation per control period, as the controller's
+//! prediction does. This module knows nothing of the solver or the service.
+
+use std::collections::VecDeque;
+
+use crate::config::MAX_DELAY_PERIODS;
+
+/// Periods of measurements scored.
+pub const WINDOW: usize = 30;
+/// A delay is taken up when its score is below this fraction of the
+/// current one's...
+const SWITCH_RATIO: f64 = 0.5;
+/// ...and better by at least this much per scored period, (m/s)²: the
+/// velocity loop's own error does not move the estimate.
+const SWITCH_MARGIN: f64 = 1e-4;
+/// Length that turns a turn-rate error into a speed, m (about the robot's
+/// radius: the speed of its rim).
+const OMEGA_LENGTH: f64 = 0.3;
+
+/// The delay estimate and what it is made from.
+#[derive(Debug, Clone)]
+pub struct DelayEstimator {
+    delay: usize,
+    /// Commands sent, oldest first; the last is the latest step's.
+    commands: VecDeque<[f64; 2]>,
+    /// Measured `(v, ω)`, oldest first; `measured[i]` came with the
+    /// observation after `commands[i + offset]` was sent (see `observe`).
+    measured: VecDeque<[f64; 2]>,
+}
+
+impl DelayEstimator {
+    /// Starts at `prior` periods.
+    pub fn new(prior: usize) -> Self {
+        Self {
+            delay: prior.min(MAX_DELAY_PERIODS),
+            commands: VecDeque::with_capacity(WINDOW + MAX_DELAY_PERIODS + 2),
+            measured: VecDeque::with_capacity(WINDOW + 1),
+        }
+    }
+
+    /// The current estimate, periods.
+    pub fn delay(&self) -> usize {
+        self.delay
+    }
+
+    /// Forgets the history (a new robot or a gap), keeping the estimate.
+    pub fn reset(&mut self) {
+        self.commands.clear();
+        self.measured.clear();
+    }
+
+    /// The robot velocity `(v, ω)` of a new observation, before this
+    /// step's command is sent; updates the estimate.
+    pub fn observe(&mut self, v: f64, omega: f64) {
+        if self.commands.is_empty() {
+            return; // nothing sent yet to compare with
+        }
+        self.measured.push_back([v, omega]);
+        if self.measured.len() > WINDOW {
+            self.measured.pop_front();
+        }
+        self.update();
+    }
+
+    /// Records the command sent for the step just made.
+    pub fn sent(&mut self, v: f64, omega: f64) {
+        self.commands.push_back([v, omega]);
+        if self.commands.len() > WINDOW + MAX_DELAY_PERIODS + 1 {
+            self.commands.pop_front();
+        }
+    }
+
+    /// Replaces the latest commands with what the caller says was sent
+    /// (oldest first; a session's stops, which the controller never made).
+    pub fn correct_recent(&mut self, sent: &[[f64; 2]]) {
+        let n = sent.len().min(self.commands.len());
+        let start = self.commands.len() - n;
+        for (slot, c) in self
+            .commands
+            .range_mut(start..)
+            .zip(&sent[sent.len() - n..])
+        {
+            *slot = *c;
+        }
+    }
+
+    /// Score of delay `lag` over the window: the mean squared speed
+    /// difference, or `None` when the history is too short for it.
+    fn score(&self, lag: usize) -> Option<f64> {
+        // measured.back() came after commands.back() was sent: it is the
+        // velocity of the period in which commands[len - 1 - lag] applied.
+        let m = self.measured.len();
+        let c = self.commands.len();
+        if m < WINDOW || c < m + lag {
+            return None;
+        }
+        let sum: f64 = (0..m)
+            .map(|i| {
+                let meas = self.measured[m - 1 - i];
+                let cmd = self.commands[c - 1 - lag - i];
+                let dv = meas[0] - cmd[0];
+                let dw = (meas[1] - cmd[1]) * OMEGA_LENGTH;
+                dv * dv + dw * dw
+            })
+            .sum();
+        Some(sum / m as f64)
+    }
+
+    fn update(&mut self) {
+        let Some(current) = self.score(self.delay) else {
+            return;
+        };
+        let best = (0..=MAX_DELAY_PERIODS)
+            .filter_map(|lag| self.score(lag).map(|s| (lag, s)))
+            .min_by(|a, b| a.1.total_cmp(&b.1));
+        if let Some((lag, s)) = best {
+            if s < SWITCH_RATIO * current && current - s > SWITCH_MARGIN {
+                self.delay = lag;
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A robot that applies each command `delay` periods late, its
+    /// velocity reaching the applied command by the period's end; the
+    /// commands sweep so that every delay is distinguishable.
+    fn drive(est: &mut DelayEstimator, delay: usize, steps: usize) {
+        let command = |k: usize| {
+            [
+                0.15 + 0.1 * (k as f64 * 0.4).sin(),
+                0.4 * (k as f64 * 0.3).cos(),
+            ]
+        };
+        for k in 0..steps {
+            // The velocity observed at step k: the command of step k-1-delay
+            // (rest before the first arrives).
+            let applied = k.checked_sub(1 + delay).map_or([0.0, 0.0], command);
+            est.observe(applied[0], applied[1]);
+            let c = command(k);
+            est.sent(c[0], c[1]);
+        }
+    }
+
+    #[test]
+    fn the_delay_that_explains_the_velocities_is_found() {
+        for truth in 0..=3 {
+            for prior in [0, 1, 4] {
+                let mut est = DelayEstimator::new(prior);
+                drive(&mut est, truth, WINDOW + 20);
+                assert_eq!(est.delay(), truth, "truth {truth}, prior {prior}");
+            }
+        }
+    }
+
+    #[test]
+    fn steady_commands_leave_the_estimate_where_it_is() {
+        let mut est = DelayEstimator::new(1);
+        for _ in 0..3 * WINDOW {
+            est.observe(0.2, 0.1);
+            est.sent(0.2, 0.1);
+        }
+        assert_eq!(est.delay(), 1);
+    }
+
+    #[test]
+    fn corrected_commands_replace_the_latest() {
+        let mut est = DelayEstimator::new(0);
+        est.sent(0.1, 0.0);
+        est.sent(0.2, 0.0);
+        est.sent(0.3, 0.0);
+        est.correct_recent(&[[0.0, 0.0], [0.0, 0.5]]);
+        let got: Vec<_> = est.commands.iter().copied().collect();
+        assert_eq!(got, [[0.1, 0.0], [0.0, 0.0], [0.0, 0.5]]);
+    }
+}
