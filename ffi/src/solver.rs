@@ -821,8 +821,9 @@ unsafe extern "C" fn intermediate_cb<P: Problem>(
 mod tests {
     use super::*;
 
-    /// min Σ (x_i - i - 1)², 0 <= x_i <= 10, no constraints (m = 0: Ipopt passes null vectors).
-    struct Separable(usize);
+    /// min Σ (x_i - i - 1)², 0 <= x_i <= 10, no constraints (m = 0: Ipopt passes null vectors);
+    /// its Hessian (evaluated once per iteration) takes the given time.
+    struct Separable(usize, Duration);
 
     impl Problem for Separable {
         fn num_variables(&self) -> usize {
@@ -874,6 +875,7 @@ mod tests {
             _: bool,
             values: &mut [f64],
         ) -> bool {
+            std::thread::sleep(self.1);
             values.fill(2.0 * obj_factor);
             true
         }
@@ -881,7 +883,7 @@ mod tests {
 
     #[test]
     fn unconstrained_problem_solves() {
-        let mut solver = Solver::new(Separable(3), &Options::default()).unwrap();
+        let mut solver = Solver::new(Separable(3, Duration::ZERO), &Options::default()).unwrap();
         for start in [Start::Cold, Start::WarmFromLast, Start::Primal(&[1.0; 3])] {
             let r = solver.solve(start, None).unwrap();
             assert_eq!(r.status, Status::Converged, "{r:?}");
@@ -890,6 +892,21 @@ mod tests {
             }
             assert!(solver.solution().lambda.is_empty());
         }
+    }
+
+    #[test]
+    fn a_solve_does_not_start_an_iteration_that_would_end_past_its_deadline() {
+        let iteration = Duration::from_millis(100);
+        let mut solver = Solver::new(Separable(3, iteration), &Options::default()).unwrap();
+        let free = solver.solve(Start::Cold, None).unwrap();
+        assert_eq!(free.status, Status::Converged, "{free:?}");
+        assert!(free.iterations >= 3, "{free:?}");
+        // The deadline falls in the middle of the second iteration: once the
+        // first has shown how long one takes, the second is not started.
+        let deadline = Instant::now() + iteration * 3 / 2;
+        let cut = solver.solve(Start::Cold, Some(deadline)).unwrap();
+        assert_eq!(cut.status, Status::DeadlineReached, "{cut:?}");
+        assert_eq!(cut.iterations, 1, "{cut:?}");
     }
 
     #[test]
@@ -912,7 +929,7 @@ mod tests {
     #[test]
     #[ignore]
     fn cost_of_switching_start_mode() {
-        let mut solver = Solver::new(Separable(3), &Options::default()).unwrap();
+        let mut solver = Solver::new(Separable(3, Duration::ZERO), &Options::default()).unwrap();
         let rounds = 100_000;
         let t0 = Instant::now();
         for i in 0..rounds {
