@@ -58,7 +58,7 @@ pub struct Key {
 impl Key {
     /// The key of a solve from `x0` towards the pose goal `goal` (world
     /// frame), of the tracking problem or the terminal-cost one; `None`
-    /// unless the robot and the box are at rest ([`REST`]).
+    /// unless the robot and the box are at rest (`REST`).
     pub fn new(tracking: bool, x0: &State, goal: [f64; 3]) -> Option<Self> {
         let at_rest = REST_RATES
             .iter()

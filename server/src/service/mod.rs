@@ -2,16 +2,16 @@
 //!
 //! The front process (tokio + tonic) checks every request
 //! ([`convert`]), keeps the sessions' observation slots and statistics, and
-//! sends the solver work to N worker processes ([`pool`], [`worker`]) over a
+//! sends the solver work to N worker processes (`pool`, `worker`) over a
 //! small framed protocol ([`protocol`]): Ipopt/MUMPS serialise solves within
 //! a process, so parallelism needs processes. Each Control stream's
 //! controller lives on one worker, pinned there when the stream is
 //! configured, if admission control finds room for it on a worker
-//! ([`capacity`]). Health (`grpc.health.v1`) and reflection (v1 and v1alpha) are
-//! served beside it, and Prometheus text on `--metrics-listen` ([`metrics`]).
+//! (`capacity`). Health (`grpc.health.v1`) and reflection (v1 and v1alpha) are
+//! served beside it, and Prometheus text on `--metrics-listen` (`metrics`).
 //!
-//! This module holds the service itself ([`Shared`] and the `FreePush`
-//! methods); [`serve`](mod@serve) runs the process around it: options,
+//! This module holds the service itself (`Shared` and the `FreePush`
+//! methods); `serve` runs the process around it: options,
 //! logging, binding, the worker pool, signals, drain and shutdown.
 
 mod capacity;
