@@ -3,7 +3,8 @@
 //! the worker, refuses the next with RESOURCE_EXHAUSTED saying how loaded
 //! it is and what the session would need, shows the demand and the
 //! worker's utilisation in `GetStats` and `/metrics`, and admits a new
-//! session again once one has closed. The admitted sessions only ever
+//! session again once one has closed; a fresh server has measured its step
+//! cost (the start-up calibration) before it answers. The admitted sessions only ever
 //! see observations at their goal (answered without a solve), so that no
 //! measured step time changes what a new session is assumed to need.
 
@@ -72,6 +73,24 @@ fn check_refusal(status: &tonic::Status) {
     ] {
         assert!(m.contains(part), "{part:?} not in the refusal {m:?}");
     }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_fresh_server_has_measured_its_step_cost_before_it_takes_requests() {
+    let server = Server::start(&["--workers", "2"]);
+    let mut grpc = server.grpc().await;
+    let r = stats(&mut grpc).await;
+    // The start-up calibration's steps, not a session's: nothing was
+    // served, and the prior of a first session is priced by the machine.
+    assert_eq!((r.solves, r.total_sessions, r.active_sessions), (0, 0, 0));
+    assert!(
+        r.step_ms_per_interval > 0.0 && r.step_ms_per_interval < 10.0,
+        "{r:?}"
+    );
+    assert!(
+        r.workers.iter().all(|w| w.alive && w.sessions == 0),
+        "{r:?}"
+    );
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

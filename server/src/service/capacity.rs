@@ -29,7 +29,8 @@ pub const MEASURED_AFTER: Duration = Duration::from_secs(2);
 /// time (the prior of new sessions): its first ones are cold.
 pub const WARM_AFTER_STEPS: u64 = 3;
 
-/// Step time per horizon interval assumed before any step was measured,
+/// Step time per horizon interval assumed before any step was measured
+/// (the start-up calibration, `super::calibrate`, failed on every worker),
 /// ms: N = 50 at 10 Hz is then 31 % of a worker with the margin. The
 /// bench's warm steps take 2-8 ms on an idle machine, but under load
 /// (40 robots arriving at once on the shared 2-core development machine)

@@ -14,6 +14,7 @@
 //! methods); `serve` runs the process around it: options,
 //! logging, binding, the worker pool, signals, drain and shutdown.
 
+mod calibrate;
 mod capacity;
 pub mod convert;
 mod metrics;

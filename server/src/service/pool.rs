@@ -663,6 +663,44 @@ impl Pool {
             lock(&slot.queue).open(session, budget_ms, load);
             slot
         };
+        self.pin(slot, session, config).await
+    }
+
+    /// Opens `session` on worker `index` whatever its load (the start-up
+    /// calibration's own session, [`super::calibrate`]).
+    pub(super) async fn open_on(
+        self: &Arc<Self>,
+        index: usize,
+        session: u64,
+        config: freepush_proto::v1::Config,
+    ) -> Result<Pin, WorkerError> {
+        let mpc = config.mpc.clone().unwrap_or_default();
+        let defaults = freepush_config::MpcSettings::default();
+        let slot = self.slots[index].clone();
+        let load = SessionLoad::new(
+            Instant::now(),
+            mpc.horizon.unwrap_or(defaults.horizon as u32),
+            mpc.dt.unwrap_or(defaults.dt),
+        );
+        let budget_ms = mpc.deadline_ms.unwrap_or(defaults.deadline_ms);
+        lock(&slot.queue).open(session, budget_ms, load);
+        self.pin(slot, session, config).await
+    }
+
+    /// Sets the mean step time per horizon interval, ms (what the start-up
+    /// calibration measured; later steps move it on).
+    pub(super) fn set_interval_cost_ms(&self, ms: f64) {
+        *lock(&self.interval_cost_ms) = Some(ms);
+    }
+
+    /// Pins `session`, already booked on `slot`'s queue, and opens its
+    /// controller there.
+    async fn pin(
+        self: &Arc<Self>,
+        slot: Arc<Slot>,
+        session: u64,
+        config: freepush_proto::v1::Config,
+    ) -> Result<Pin, WorkerError> {
         let (generation, pid) = match lock(&slot.live).as_ref() {
             Some(l) => (l.generation, l.pid),
             None => (u64::MAX, 0),

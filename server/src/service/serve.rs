@@ -234,6 +234,9 @@ async fn run(args: ServeArgs) -> Result<(), CliError> {
     )
     .await
     .map_err(CliError::Runtime)?;
+    // Admission prices the first sessions by this machine's measured step
+    // cost, not by a fixed guess.
+    super::calibrate::calibrate(&pool).await;
     let shared = Arc::new(Shared::new(
         pool.clone(),
         stats,

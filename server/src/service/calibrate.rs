@@ -1,0 +1,109 @@
+//! Start-up calibration of admission control's prior: before the server
+//! takes requests, each worker runs a short closed loop of the default
+//! configuration on the model plant, and the median of its warm steps'
+//! time per horizon interval becomes the server's measured step cost
+//! ([`Pool::interval_cost_ms`]), which prices the sessions not yet measured
+//! ([`super::capacity::prior_demand`]).
+//!
+//! Without it, robots that arrive together on a fresh server are admitted
+//! on a fixed guess ([`super::capacity::DEFAULT_INTERVAL_COST_MS`]), chosen
+//! for a machine loaded by other work. On a quiet machine that guess
+//! admitted 4 of 40 robots arriving at once, where 26 arriving over 20 s
+//! were carried with 0.3 % of their replies late (BENCHMARKS.md section
+//! 6). The calibration measures this machine as it is when the server
+//! starts.
+
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use freepush_model::{ContactEstimate, Observation};
+use freepush_plant::model::ModelPlant;
+use freepush_plant::Plant;
+
+use super::capacity::WARM_AFTER_STEPS;
+use super::pool::Pool;
+use super::protocol::{self as wire, request, response};
+use crate::sim::Scenario;
+use crate::Config;
+
+/// Steps of each worker's closed loop: a cold start, then warm steps.
+pub const STEPS: usize = 25;
+
+/// Session ids of the calibration, one per worker, far from the service's.
+const SESSION_BASE: u64 = u64::MAX - 1024;
+
+/// Runs the calibration on every worker at once and sets the pool's step
+/// cost from it; the measured cost per interval, ms, or `None` when no
+/// worker answered (the server then starts on the fixed guess).
+pub async fn calibrate(pool: &Arc<Pool>) -> Option<f64> {
+    let started = Instant::now();
+    let tasks: Vec<_> = (0..pool.len())
+        .map(|index| {
+            let pool = pool.clone();
+            tokio::spawn(async move { run(&pool, index).await })
+        })
+        .collect();
+    let mut per_interval = Vec::new();
+    for (index, task) in tasks.into_iter().enumerate() {
+        match task.await {
+            Ok(Ok(times)) => per_interval.extend(times),
+            Ok(Err(e)) => tracing::warn!(worker = index, error = %e, "calibration failed"),
+            Err(e) => tracing::warn!(worker = index, error = %e, "calibration task failed"),
+        }
+    }
+    if per_interval.is_empty() {
+        return None;
+    }
+    per_interval.sort_by(f64::total_cmp);
+    let median = per_interval[per_interval.len() / 2];
+    pool.set_interval_cost_ms(median);
+    tracing::info!(
+        step_ms_per_interval = median,
+        warm_steps = per_interval.len(),
+        took_ms = started.elapsed().as_secs_f64() * 1e3,
+        "calibrated the admission prior"
+    );
+    Some(median)
+}
+
+/// One worker's closed loop: each warm step's time per interval, ms.
+async fn run(pool: &Arc<Pool>, index: usize) -> Result<Vec<f64>, String> {
+    let config = Config::default();
+    let model = config.model();
+    let horizon = config.mpc.horizon as f64;
+    let budget = Duration::from_secs_f64(config.mpc.deadline_ms / 1e3);
+    let scenario = Scenario::relative("calibration", &model, 0.0, 1.5, 30.0);
+    let mut plant = ModelPlant::new(model, scenario.start, config.mpc.dt);
+    let session = SESSION_BASE + index as u64;
+    let pin = pool
+        .open_on(index, session, config.to_proto())
+        .await
+        .map_err(|e| e.to_string())?;
+    let mut previous: Option<(Observation, ContactEstimate)> = None;
+    let mut times = Vec::with_capacity(STEPS);
+    for k in 0..STEPS {
+        let obs = plant.observe();
+        let estimate = model.estimate(&obs, previous.as_ref().map(|(o, e)| (o, e)));
+        let sent = Instant::now();
+        let answer = pin
+            .call(request::Body::Step(wire::Step {
+                session,
+                state: estimate.state.to_vec(),
+                goal: scenario.goal.to_vec(),
+                deadline_monotonic_ns: wire::monotonic_ns() + budget.as_nanos() as u64,
+                ..Default::default()
+            }))
+            .await
+            .map_err(|e| e.to_string())?;
+        let took = sent.elapsed();
+        let response::Body::Stepped(r) = answer else {
+            return Err(format!("unexpected answer to a step: {answer:?}"));
+        };
+        if k as u64 > WARM_AFTER_STEPS {
+            times.push(took.as_secs_f64() * 1e3 / horizon);
+        }
+        plant.step(r.v, r.omega);
+        previous = Some((obs, estimate));
+    }
+    Ok(times)
+}
