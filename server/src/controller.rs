@@ -539,6 +539,15 @@ impl Controller {
         }
     }
 
+    /// Periods went by that this controller did not step (its caller
+    /// answered them, or dropped their observations): the delay estimate's
+    /// record of consecutive periods starts again (the estimate stays).
+    pub fn forget_delay_history(&mut self) {
+        if let Some(e) = &mut self.delay_estimator {
+            e.reset();
+        }
+    }
+
     /// The actuation delay planned for, periods: the estimate, or the
     /// configured `mpc.delay_periods`.
     pub fn delay_periods(&self) -> usize {

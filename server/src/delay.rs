@@ -13,7 +13,10 @@
 //! and the estimate stays where it is.
 //!
 //! It assumes one observation per control period, as the controller's
-//! prediction does. This module knows nothing of the solver or the service.
+//! prediction does; where periods went by unseen (a service that answered
+//! or dropped some observations itself) its record starts again
+//! ([`DelayEstimator::reset`]). This module knows nothing of the solver or
+//! the service.
 
 use std::collections::VecDeque;
 

@@ -74,6 +74,12 @@ pub struct Step {
     /// too, which the worker never sees).
     #[prost(double, repeated, tag = "6")]
     pub in_flight: Vec<f64>,
+    /// The worker answered the observation just before this one: no
+    /// period went by that the session answered itself (a stop) or whose
+    /// observation was dropped, so the controller's own record of periods
+    /// is unbroken (the delay estimate compares consecutive ones).
+    #[prost(bool, tag = "7")]
+    pub contiguous: bool,
     /// Follow the session's path instead of going to `goal`.
     #[prost(bool, tag = "30")]
     pub follow_path: bool,
@@ -292,6 +298,7 @@ mod tests {
                 include_plan: true,
                 deadline_monotonic_ns: 123_456_789,
                 in_flight: vec![0.2, -0.1],
+                contiguous: true,
                 follow_path: true,
                 path: Some(pb::Path {
                     points: vec![pb::Waypoint {

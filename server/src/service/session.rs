@@ -418,6 +418,8 @@ async fn process_loop(
     // from where those still in flight take the robot.
     let keep = freepush_config::MAX_DELAY_PERIODS;
     let mut in_flight: VecDeque<[f64; 2]> = VecDeque::with_capacity(keep + 1);
+    // The observation the worker answered last.
+    let mut worker_seq: Option<u64> = None;
     loop {
         let next = loop {
             {
@@ -457,11 +459,14 @@ async fn process_loop(
         }
         let send_path = target.path.is_some() && worker_version != Some(target.version);
         let (mut reply, called_worker) = tokio::select! {
-            r = answer(ctx, setup, pin, &p, &target, &mut tracker, send_path, &in_flight, id) => r?,
+            r = answer(ctx, setup, pin, &p, &target, &mut tracker, send_path, (&in_flight, worker_seq), id) => r?,
             _ = out.closed() => return Ok(replies),
         };
         if send_path && called_worker {
             worker_version = Some(target.version);
+        }
+        if called_worker {
+            worker_seq = Some(p.seq);
         }
         in_flight.push_back([reply.v, reply.omega]);
         if in_flight.len() > keep {
@@ -512,7 +517,7 @@ async fn answer(
     target: &Target,
     tracker: &mut PathTracker,
     send_path: bool,
-    in_flight: &VecDeque<[f64; 2]>,
+    (in_flight, worker_seq): (&VecDeque<[f64; 2]>, Option<u64>),
     id: u64,
 ) -> Result<(pb::ControlReply, bool), Status> {
     let object = p.observation.object;
@@ -570,6 +575,7 @@ async fn answer(
             include_plan: setup.settings.include_plan,
             deadline_monotonic_ns,
             in_flight: in_flight.iter().flatten().copied().collect(),
+            contiguous: worker_seq.is_some_and(|s| s.checked_add(1) == Some(p.seq)),
             follow_path: target.path.is_some(),
             path: target
                 .path

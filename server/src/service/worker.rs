@@ -42,6 +42,7 @@ fn solution_config(config: &Config) -> Config {
     let mut c = config.clone();
     c.mpc.deadline_ms = 0.0;
     c.mpc.delay_periods = 0;
+    c.mpc.estimate_delay = true;
     c
 }
 
@@ -169,6 +170,9 @@ impl Worker {
                 FailureKind::Internal,
                 "in_flight holds [v, omega] pairs",
             ));
+        }
+        if !s.contiguous {
+            controller.forget_delay_history();
         }
         if !s.in_flight.is_empty() {
             let sent: Vec<Command> = s
