@@ -3,12 +3,13 @@
 //! cold solve, timings, plan, goal changes, contact loss, goal reached)
 //! and its statistics; the newest of a burst of observations wins;
 //! concurrent sessions compute exactly what the same sessions compute one
-//! after the other; a client that goes away in the middle of a solve frees
+//! after the other; a robot that applies its commands late is planned for
+//! the delay the server estimates; a client that goes away in the middle of a solve frees
 //! its session; a session reconnects when the server restarts.
 
 use std::time::{Duration, Instant};
 
-use freepush_client::closed_loop::LoopOptions;
+use freepush_client::closed_loop::{LoopOptions, LoopOutcome};
 use freepush_client::config::{ConfigBuilder, Hessian};
 use freepush_client::{pb, Client};
 use freepush_e2e::{
@@ -74,6 +75,15 @@ async fn closed_loop_push_through_grpc_reaches_its_goal() {
     );
 }
 
+/// `field` of each reply whose command came from a new plan.
+fn planned<T>(out: &LoopOutcome, field: impl Fn(&pb::ControlReply) -> T) -> Vec<T> {
+    out.steps
+        .iter()
+        .filter(|s| s.reply.source == pb::CommandSource::Plan as i32)
+        .map(|s| field(&s.reply))
+        .collect()
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn replies_carry_the_friction_estimate_when_adapting() {
     let server = Server::start(&[]);
@@ -88,12 +98,7 @@ async fn replies_carry_the_friction_estimate_when_adapting() {
     };
     let out = push(&client, &config, 1.5, 0.0, options, "e2e adapting").await;
     let mu = freepush_e2e::effective(&config).object.mu;
-    let solved: Vec<f64> = out
-        .steps
-        .iter()
-        .filter(|s| s.reply.source == pb::CommandSource::Plan as i32)
-        .map(|s| s.reply.friction_mu_estimate)
-        .collect();
+    let solved = planned(&out, |r| r.friction_mu_estimate);
     assert!(solved.len() > 20, "{} solved steps", solved.len());
     // The configured μ until the window is full enough, then an estimate
     // inside the clamp (the model plant is the controller's own box).
@@ -137,12 +142,7 @@ async fn a_robot_that_applies_commands_late_is_planned_for_the_delay_estimated()
             .await
             .unwrap();
     session.finish().await.unwrap();
-    let delays: Vec<u32> = out
-        .steps
-        .iter()
-        .filter(|s| s.reply.source == pb::CommandSource::Plan as i32)
-        .map(|s| s.reply.delay_periods)
-        .collect();
+    let delays = planned(&out, |r| r.delay_periods);
     // The configured 0 until a window of velocities has been compared with
     // the commands, then the robot's 2, and it stays there.
     assert_eq!(delays.first(), Some(&0), "{delays:?}");
