@@ -534,8 +534,7 @@ impl Controller {
         self.in_flight.clear();
         self.in_flight.extend(recent.iter().copied());
         if let Some(e) = &mut self.delay_estimator {
-            let pairs: Vec<[f64; 2]> = recent.iter().map(|c| [c.v, c.omega]).collect();
-            e.correct_recent(&pairs);
+            e.correct_recent(recent.iter().map(|c| [c.v, c.omega]));
         }
     }
 

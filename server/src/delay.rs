@@ -89,15 +89,11 @@ impl DelayEstimator {
 
     /// Replaces the latest commands with what the caller says was sent
     /// (oldest first; a session's stops, which the controller never made).
-    pub fn correct_recent(&mut self, sent: &[[f64; 2]]) {
+    pub fn correct_recent(&mut self, sent: impl ExactSizeIterator<Item = [f64; 2]>) {
         let n = sent.len().min(self.commands.len());
-        let start = self.commands.len() - n;
-        for (slot, c) in self
-            .commands
-            .range_mut(start..)
-            .zip(&sent[sent.len() - n..])
-        {
-            *slot = *c;
+        let (skip, start) = (sent.len() - n, self.commands.len() - n);
+        for (slot, c) in self.commands.range_mut(start..).zip(sent.skip(skip)) {
+            *slot = c;
         }
     }
 
@@ -189,7 +185,7 @@ mod tests {
         est.sent(0.1, 0.0);
         est.sent(0.2, 0.0);
         est.sent(0.3, 0.0);
-        est.correct_recent(&[[0.0, 0.0], [0.0, 0.5]]);
+        est.correct_recent([[0.0, 0.0], [0.0, 0.5]].into_iter());
         let got: Vec<_> = est.commands.iter().copied().collect();
         assert_eq!(got, [[0.1, 0.0], [0.0, 0.0], [0.0, 0.5]]);
     }
