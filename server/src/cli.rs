@@ -246,6 +246,88 @@ pub struct ScenarioReport {
     pub delay_periods: usize,
 }
 
+/// One control step of a bench run, as `bench --trace` writes it (one JSON
+/// object per line): what a per-step look at a scenario needs (where the
+/// slow steps are, what the plan commanded, when the box moved).
+#[derive(Serialize)]
+struct TraceRecord<'a> {
+    scenario: &'a str,
+    plant: &'a str,
+    rows: &'a str,
+    mode: &'a str,
+    /// Simulated time of the observation, s.
+    t: f64,
+    /// The true box pose `[x, y, θ]`.
+    object: [f64; 3],
+    /// The state the controller planned from `[x, y, θ, v, ω, φ, d, φ̇, ḋ]`.
+    state: State,
+    /// The command sent `(v, ω)`.
+    v: f64,
+    omega: f64,
+    source: &'static str,
+    status: &'static str,
+    iterations: u32,
+    solves: u32,
+    restarted: bool,
+    templated: bool,
+    stalled: bool,
+    deadline_missed: bool,
+    solve_ms: f64,
+    /// Observation to command, ms.
+    step_ms: f64,
+    /// Path scenarios: the true box's distance to the path, m.
+    lateral_error_m: Option<f64>,
+    delay_periods: usize,
+}
+
+fn source_name(source: crate::controller::CommandSource) -> &'static str {
+    use crate::controller::CommandSource as S;
+    match source {
+        S::Plan => "plan",
+        S::PreviousPlan => "previous_plan",
+        S::Stop => "stop",
+    }
+}
+
+/// Writes the steps of `out` to `trace`, one JSON object per line.
+fn write_trace(
+    trace: &mut dyn std::io::Write,
+    out: &RunOutcome,
+    row: &Row,
+    mode: MpcMode,
+) -> Result<(), CliError> {
+    for s in &out.steps {
+        let record = TraceRecord {
+            scenario: &out.name,
+            plant: row.plant.as_str(),
+            rows: row.rows(),
+            mode: mode_name(mode),
+            t: s.time,
+            object: s.object,
+            state: s.state,
+            v: s.output.command.v,
+            omega: s.output.command.omega,
+            source: source_name(s.output.source),
+            status: s.output.status.as_str(),
+            iterations: s.output.iterations,
+            solves: s.output.solves,
+            restarted: s.output.restarted,
+            templated: s.output.templated,
+            stalled: s.output.stalled,
+            deadline_missed: s.output.deadline_missed,
+            solve_ms: ms(s.output.solve_time),
+            step_ms: ms(s.step_time),
+            lateral_error_m: s.lateral_error,
+            delay_periods: s.output.delay_periods,
+        };
+        serde_json::to_writer(&mut *trace, &record)
+            .map_err(std::io::Error::from)
+            .and_then(|()| trace.write_all(b"\n"))
+            .map_err(|e| CliError::Runtime(format!("writing the trace: {e}")))?;
+    }
+    Ok(())
+}
+
 #[derive(Serialize)]
 pub struct BenchReport {
     pub scenarios: Vec<ScenarioReport>,
@@ -441,6 +523,14 @@ pub fn rows(plants: &[PlantKind], realistic: Option<bool>) -> Vec<Row> {
     out
 }
 
+/// Where `bench` reports: a table or one JSON object on stdout, and
+/// optionally every step to `trace` (one JSON object per
+/// line).
+pub struct BenchOutput<'a> {
+    pub json: bool,
+    pub trace: Option<&'a mut dyn std::io::Write>,
+}
+
 /// `bench`: the reference scenarios in closed loop on each row set, with
 /// latency figures, in each of `modes` (none: the configuration's own).
 pub fn bench(
@@ -450,8 +540,9 @@ pub fn bench(
     modes: &[MpcMode],
     limits: RunLimits,
     templates: bool,
-    json: bool,
+    output: BenchOutput<'_>,
 ) -> Result<(), CliError> {
+    let BenchOutput { json, mut trace } = output;
     let scenarios = select_scenarios(&config, names)?;
     let model = config.model();
     let modes = if modes.is_empty() {
@@ -486,6 +577,9 @@ pub fn bench(
                 let mut plant = row.plant(&config, scenario, index)?;
                 let out = run(&mut controller, plant.as_mut(), scenario, limits, |_, _| {})
                     .map_err(|e| CliError::Runtime(e.to_string()))?;
+                if let Some(trace) = trace.as_deref_mut() {
+                    write_trace(trace, &out, row, mode)?;
+                }
                 let report = report_of(
                     &out,
                     row,

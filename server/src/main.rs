@@ -66,6 +66,11 @@ enum Command {
         /// an earlier scenario's cold start (the controller's default).
         #[arg(long)]
         no_templates: bool,
+        /// Also write every control step to this file, one JSON object per
+        /// line (scenario, time, true box pose, state, command, solver
+        /// figures).
+        #[arg(long)]
+        trace: Option<PathBuf>,
     },
     /// One closed-loop push in-process, with progress and the outcome.
     Demo {
@@ -107,6 +112,7 @@ fn run(cli: Cli) -> Result<bool, CliError> {
             goal_tolerance,
             time_limit,
             no_templates,
+            trace,
         }) => {
             let plants = if plants.is_empty() {
                 PlantKind::ALL.to_vec()
@@ -125,6 +131,13 @@ fn run(cli: Cli) -> Result<bool, CliError> {
                     _ => freepush_server::config::MpcMode::Free,
                 })
                 .collect();
+            let mut trace = trace
+                .map(|path| {
+                    std::fs::File::create(&path)
+                        .map(std::io::BufWriter::new)
+                        .map_err(|e| CliError::Input(format!("--trace {}: {e}", path.display())))
+                })
+                .transpose()?;
             cli::bench(
                 cli::load_config(config.as_deref())?,
                 &rows,
@@ -135,8 +148,17 @@ fn run(cli: Cli) -> Result<bool, CliError> {
                     time_limit,
                 },
                 !no_templates,
-                json,
+                cli::BenchOutput {
+                    json,
+                    trace: trace.as_mut().map(|w| w as &mut dyn std::io::Write),
+                },
             )
+            .and_then(|()| {
+                trace.map_or(Ok(()), |mut w| {
+                    std::io::Write::flush(&mut w)
+                        .map_err(|e| CliError::Runtime(format!("writing the trace: {e}")))
+                })
+            })
             .map(|()| true)
         }
         Some(Command::Demo {

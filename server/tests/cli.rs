@@ -144,3 +144,64 @@ fn bench_json_reports_every_field() {
     assert!(s["iterations"]["max"].as_f64().unwrap() >= s["iterations"]["p50"].as_f64().unwrap());
     assert!(v["cold_solve_ms"].as_f64().unwrap() > 0.0);
 }
+
+#[test]
+fn bench_trace_has_one_line_per_step_that_agrees_with_the_report() {
+    let dir = std::env::temp_dir().join(format!("freepush-trace-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = dir.join("trace.jsonl");
+    let v = json(&run(
+        &[
+            "bench",
+            "--json",
+            "--scenario",
+            "straight_1.5m",
+            "--plant",
+            "model",
+            "--rows",
+            "nominal",
+            "--trace",
+            path.to_str().unwrap(),
+        ],
+        "",
+    ));
+    let s = &v["scenarios"][0];
+    let text = std::fs::read_to_string(&path).unwrap();
+    std::fs::remove_dir_all(&dir).unwrap();
+    let steps: Vec<serde_json::Value> = text
+        .lines()
+        .map(|l| serde_json::from_str(l).expect("one JSON object per line"))
+        .collect();
+    assert_eq!(steps.len() as u64, s["solves"].as_u64().unwrap());
+    let iterations: u64 = steps.iter().map(|r| r["iterations"].as_u64().unwrap()).sum();
+    assert!(iterations > 0);
+    assert_eq!(steps[0]["t"], 0.0);
+    assert_eq!(steps[0]["scenario"], "straight_1.5m");
+    assert_eq!(steps[0]["state"].as_array().unwrap().len(), 9);
+    // The report's slowest warm step is in the trace.
+    let slowest = steps[1..]
+        .iter()
+        .map(|r| r["solve_ms"].as_f64().unwrap())
+        .fold(0.0, f64::max);
+    let max = s["solve_ms"]["max"].as_f64().unwrap();
+    assert!((slowest - max).abs() < 0.01, "{slowest} vs {max}");
+    let last = steps.last().unwrap();
+    assert!(last["t"].as_f64().unwrap() < s["sim_time_s"].as_f64().unwrap());
+}
+
+#[test]
+fn bench_trace_to_an_unwritable_path_is_a_clear_error() {
+    let out = run(
+        &[
+            "bench",
+            "--scenario",
+            "straight_1.5m",
+            "--trace",
+            "/nonexistent-dir/trace.jsonl",
+        ],
+        "",
+    );
+    assert_eq!(out.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("--trace /nonexistent-dir/trace.jsonl"), "{err}");
+}
