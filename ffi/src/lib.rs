@@ -203,6 +203,10 @@ pub enum Status {
     DeadlineReached,
     /// `Maximum_Iterations_Exceeded` (-1) or `Maximum_CpuTime_Exceeded` (-4).
     IterationLimit,
+    /// Stopped by the solve's [`IterationBudget`]: after its iterations, at an iterate whose
+    /// constraint violation was within the budget's. Not converged, but a point the caller
+    /// asked to accept.
+    Truncated,
     /// `Infeasible_Problem_Detected` (2): converged to a point of local infeasibility.
     Infeasible,
     /// Anything else (restoration failure, tiny steps, invalid numbers, diverging, errors).
@@ -217,6 +221,7 @@ impl Status {
             Status::Acceptable => "acceptable",
             Status::DeadlineReached => "deadline_reached",
             Status::IterationLimit => "iteration_limit",
+            Status::Truncated => "truncated",
             Status::Infeasible => "infeasible",
             Status::Failed => "failed",
         }
@@ -225,6 +230,43 @@ impl Status {
     /// Converged or Acceptable.
     pub fn is_success(self) -> bool {
         matches!(self, Status::Converged | Status::Acceptable)
+    }
+
+    /// A success, or stopped by an [`IterationBudget`] within its constraint violation: a
+    /// point the caller can use.
+    pub fn is_usable(self) -> bool {
+        self.is_success() || self == Status::Truncated
+    }
+}
+
+/// When a solve may stop before it converges ([`Solver::solve_with_budget`]): at the first
+/// iterate, from iteration `iterations` on, whose constraint violation (Ipopt's `inf_pr`, as
+/// in [`SolveReport::constraint_violation`]) is at most `max_violation`. A real-time
+/// controller warm-started from its previous plan needs a bounded number of iterations per
+/// step more than a converged plan: the next step goes on from where this one stopped.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct IterationBudget {
+    /// Iterations before the solve may stop; at least 1.
+    pub iterations: u32,
+    /// Largest constraint violation of an iterate the solve may stop at; finite, >= 0.
+    pub max_violation: f64,
+}
+
+impl IterationBudget {
+    /// Checks the fields ([`Error::InvalidBudget`] names the bad one).
+    pub fn validate(&self) -> Result<(), Error> {
+        if self.iterations == 0 {
+            return Err(Error::InvalidBudget(
+                "iterations = 0; at least 1 (or no budget)".into(),
+            ));
+        }
+        if !(self.max_violation.is_finite() && self.max_violation >= 0.0) {
+            return Err(Error::InvalidBudget(format!(
+                "max_violation = {}; finite and >= 0",
+                self.max_violation
+            )));
+        }
+        Ok(())
     }
 }
 
@@ -268,6 +310,9 @@ pub enum Error {
     /// allowed strings), or [`Options::validate`] did.
     #[error("invalid Ipopt option `{name}` = `{value}`")]
     InvalidOption { name: String, value: String },
+    /// An [`IterationBudget`] with a bad field.
+    #[error("invalid iteration budget: {0}")]
+    InvalidBudget(String),
     /// An option the solver manages itself was given in [`Options::extra`].
     #[error(
         "option `{name}` is set by the solver for each solve and cannot be given in Options::extra"

@@ -9,7 +9,7 @@ use std::time::{Duration, Instant};
 use ipopt_sys as sys;
 
 use crate::options::OptionValue;
-use crate::{Error, Options, Problem, Solution, SolveReport, Start, Status};
+use crate::{Error, IterationBudget, Options, Problem, Solution, SolveReport, Start, Status};
 
 /// Serialises every use of Ipopt in the process (see the crate docs for why).
 static IPOPT_LOCK: Mutex<()> = Mutex::new(());
@@ -71,6 +71,8 @@ struct Callbacks<P> {
     g_upper: Vec<f64>,
     deadline: Option<Instant>,
     deadline_hit: bool,
+    budget: Option<IterationBudget>,
+    budget_hit: bool,
     /// When the intermediate callback last ran in this solve, and the
     /// longest time between two of its calls (one iteration).
     last_iteration: Option<Instant>,
@@ -177,6 +179,8 @@ impl<P: Problem> Solver<P> {
             g_upper: vec![f64::INFINITY; m],
             deadline: None,
             deadline_hit: false,
+            budget: None,
+            budget_hit: false,
             last_iteration: None,
             longest_iteration: Duration::ZERO,
             panic: None,
@@ -428,6 +432,21 @@ impl<P: Problem> Solver<P> {
         start: Start<'_>,
         deadline: Option<Instant>,
     ) -> Result<SolveReport, Error> {
+        self.solve_with_budget(start, deadline, None)
+    }
+
+    /// [`Solver::solve`], stopping early with [`Status::Truncated`] as `budget` allows (none:
+    /// as `solve`). The deadline comes first: an iterate past it ends the solve as
+    /// [`Status::DeadlineReached`] whatever its violation.
+    pub fn solve_with_budget(
+        &mut self,
+        start: Start<'_>,
+        deadline: Option<Instant>,
+        budget: Option<IterationBudget>,
+    ) -> Result<SolveReport, Error> {
+        if let Some(b) = &budget {
+            b.validate()?;
+        }
         let mode = self.prepare_start(start)?;
         self.fetch_bounds()?;
         let _lock = ipopt_lock();
@@ -437,6 +456,8 @@ impl<P: Problem> Solver<P> {
         self.cb.start_mode = mode;
         self.cb.deadline = deadline;
         self.cb.deadline_hit = false;
+        self.cb.budget = budget;
+        self.cb.budget_hit = false;
         self.cb.last_iteration = None;
         self.cb.longest_iteration = Duration::ZERO;
         self.cb.panic = None;
@@ -479,7 +500,7 @@ impl<P: Problem> Solver<P> {
         }
         let progress = self.cb.progress;
         Ok(SolveReport {
-            status: classify(raw_status, self.cb.deadline_hit),
+            status: classify(raw_status, self.cb.deadline_hit, self.cb.budget_hit),
             ipopt_status: raw_status,
             iterations: progress.iterations,
             objective: if solution_updated {
@@ -511,12 +532,13 @@ unsafe fn fill(dst: &mut Vec<f64>, src: *const f64, len: usize) {
     }
 }
 
-fn classify(raw: i32, deadline_hit: bool) -> Status {
+fn classify(raw: i32, deadline_hit: bool, budget_hit: bool) -> Status {
     match raw {
         0 | 6 => Status::Converged,
         1 => Status::Acceptable,
         2 => Status::Infeasible,
         5 if deadline_hit => Status::DeadlineReached,
+        5 if budget_hit => Status::Truncated,
         -1 | -4 => Status::IterationLimit,
         _ => Status::Failed,
     }
@@ -810,6 +832,18 @@ unsafe extern "C" fn intermediate_cb<P: Problem>(
         match cb.deadline {
             Some(deadline) if now + cb.longest_iteration >= deadline => {
                 cb.deadline_hit = true;
+                return false;
+            }
+            _ => {}
+        }
+        match cb.budget {
+            // The first call (iteration 0) is the starting point, never a stop.
+            Some(b)
+                if iter_count >= 1
+                    && cb.progress.iterations >= b.iterations
+                    && inf_pr <= b.max_violation =>
+            {
+                cb.budget_hit = true;
                 false
             }
             _ => true,
@@ -911,16 +945,19 @@ mod tests {
 
     #[test]
     fn status_classification() {
-        assert_eq!(classify(0, false), Status::Converged);
-        assert_eq!(classify(6, false), Status::Converged);
-        assert_eq!(classify(1, false), Status::Acceptable);
-        assert_eq!(classify(2, false), Status::Infeasible);
-        assert_eq!(classify(5, true), Status::DeadlineReached);
-        assert_eq!(classify(5, false), Status::Failed);
-        assert_eq!(classify(-1, false), Status::IterationLimit);
-        assert_eq!(classify(-4, false), Status::IterationLimit);
+        assert_eq!(classify(0, false, false), Status::Converged);
+        assert_eq!(classify(6, false, false), Status::Converged);
+        assert_eq!(classify(1, false, false), Status::Acceptable);
+        assert_eq!(classify(2, false, false), Status::Infeasible);
+        assert_eq!(classify(5, true, false), Status::DeadlineReached);
+        assert_eq!(classify(5, false, false), Status::Failed);
+        assert_eq!(classify(-1, false, false), Status::IterationLimit);
+        assert_eq!(classify(-4, false, false), Status::IterationLimit);
+        assert_eq!(classify(5, false, true), Status::Truncated);
+        // A deadline and a budget met at once: the deadline is what the caller must know.
+        assert_eq!(classify(5, true, true), Status::DeadlineReached);
         for raw in [3, 4, -2, -3, -10, -11, -13, -100, -101, -102, -199] {
-            assert_eq!(classify(raw, false), Status::Failed, "{raw}");
+            assert_eq!(classify(raw, false, false), Status::Failed, "{raw}");
         }
     }
 

@@ -2,7 +2,7 @@ mod common;
 
 use common::{assert_close, Hs71, PanicIn, F_STAR, X_STAR};
 use freepush_ipopt::{
-    Error, HessianMode, OptionValue, Options, SolveReport, Solver, Start, Status,
+    Error, HessianMode, IterationBudget, OptionValue, Options, SolveReport, Solver, Start, Status,
 };
 use std::time::{Duration, Instant};
 
@@ -279,6 +279,79 @@ fn iteration_limit_is_a_status() {
         (Status::IterationLimit, -1, 2)
     );
     assert!(r.solution_updated && r.objective.is_finite());
+}
+
+#[test]
+fn a_budget_stops_a_solve_after_its_iterations_at_a_point_within_its_violation() {
+    let mut solver = Solver::new(Hs71::default(), &Options::default()).unwrap();
+    let full = solve(&mut solver, Start::Cold);
+    assert_eq!(full.status, Status::Converged);
+    assert!(full.iterations > 3, "{full:?}");
+
+    // Any violation accepted: it stops at exactly the budget's iterations.
+    let any = IterationBudget {
+        iterations: 2,
+        max_violation: 1e300,
+    };
+    let r = solver
+        .solve_with_budget(Start::Cold, None, Some(any))
+        .unwrap();
+    assert_eq!((r.status, r.iterations), (Status::Truncated, 2), "{r:?}");
+    assert!(r.status.is_usable() && !r.status.is_success());
+    assert!(r.solution_updated && r.objective.is_finite());
+
+    // No violation accepted: the budget never stops it, and it converges as without one.
+    let none = IterationBudget {
+        iterations: 1,
+        max_violation: 0.0,
+    };
+    let r = solver
+        .solve_with_budget(Start::Cold, None, Some(none))
+        .unwrap();
+    assert_eq!(
+        (r.status, r.iterations),
+        (Status::Converged, full.iterations)
+    );
+
+    // In between: it goes on past the budget's iterations until the violation is within it.
+    let v = 1e-3;
+    let some = IterationBudget {
+        iterations: 1,
+        max_violation: v,
+    };
+    let r = solver
+        .solve_with_budget(Start::Cold, None, Some(some))
+        .unwrap();
+    assert_eq!(r.status, Status::Truncated, "{r:?}");
+    assert!(r.constraint_violation <= v, "{r:?}");
+    assert!(r.iterations > 2 && r.iterations < full.iterations, "{r:?}");
+
+    // A plain solve afterwards is not truncated.
+    assert_eq!(solve(&mut solver, Start::Cold).status, Status::Converged);
+}
+
+#[test]
+fn a_budget_of_no_iterations_or_a_bad_violation_is_an_error() {
+    let mut solver = Solver::new(Hs71::default(), &Options::default()).unwrap();
+    for budget in [
+        IterationBudget {
+            iterations: 0,
+            max_violation: 1.0,
+        },
+        IterationBudget {
+            iterations: 1,
+            max_violation: f64::NAN,
+        },
+        IterationBudget {
+            iterations: 1,
+            max_violation: -1.0,
+        },
+    ] {
+        let e = solver
+            .solve_with_budget(Start::Cold, None, Some(budget))
+            .unwrap_err();
+        assert!(matches!(e, Error::InvalidBudget(_)), "{e}");
+    }
 }
 
 #[test]

@@ -39,7 +39,8 @@ use std::sync::{Arc, Mutex, MutexGuard};
 
 use freepush_config::{BoxPath, PathFinish, PathStatus, PathTracker};
 use freepush_ipopt::{
-    HessianMode, OptionValue, Options, Solution, SolveReport, Solver, Start, Status,
+    HessianMode, IterationBudget, OptionValue, Options, Solution, SolveReport, Solver, Start,
+    Status,
 };
 use freepush_model::state::{ix, STATE_NAMES};
 use freepush_model::{Control, State, NU, NX};
@@ -801,7 +802,11 @@ impl Controller {
         if let Some(source) = &self.warm_source {
             let steps = 1 + std::mem::take(&mut self.skipped);
             shift_solution(self.solver.problem(), source, &mut self.warm, steps);
-            let report = self.solver.solve(Start::Warm(&self.warm), Some(deadline))?;
+            let report = self.solver.solve_with_budget(
+                Start::Warm(&self.warm),
+                Some(deadline),
+                self.warm_budget(),
+            )?;
             attempts.record(&report, self.solver.solution());
         } else if let Some(key) = &key {
             let horizon = self.solver.problem().horizon();
@@ -811,7 +816,11 @@ impl Controller {
                 // Half the budget at most: a template that turns out a poor
                 // start leaves the rollouts time for theirs.
                 let half = started + deadline.saturating_duration_since(started) / 2;
-                let report = self.solver.solve(Start::Warm(&self.warm), Some(half))?;
+                let report = self.solver.solve_with_budget(
+                    Start::Warm(&self.warm),
+                    Some(half),
+                    self.warm_budget(),
+                )?;
                 attempts.record(&report, self.solver.solution());
             }
         }
@@ -957,6 +966,16 @@ impl Controller {
 
     /// Whether a plan leaves the object nearly where it is although the
     /// goal is not reached (the turn-in-place stationary point).
+    /// The iteration budget of a warm-started solve (`mpc.warm_iterations`,
+    /// `mpc.warm_violation`); none when off.
+    fn warm_budget(&self) -> Option<IterationBudget> {
+        let mpc = &self.config.mpc;
+        (mpc.warm_iterations > 0).then_some(IterationBudget {
+            iterations: mpc.warm_iterations,
+            max_violation: mpc.warm_violation,
+        })
+    }
+
     fn is_stuck(&self, w: &[f64]) -> bool {
         let p = self.solver.problem();
         let model = p.model();
@@ -1049,7 +1068,7 @@ impl Attempts {
             None => true,
             Some((b, _)) => report.objective < b.objective - 1e-9,
         };
-        if !report.status.is_success()
+        if !report.status.is_usable()
             && report.solution_updated
             && report.objective.is_finite()
             && (self.partial.is_none() || report.constraint_violation < self.partial_violation)
@@ -1057,7 +1076,7 @@ impl Attempts {
             self.partial = Some(solution.clone());
             self.partial_violation = report.constraint_violation;
         }
-        if report.status.is_success() && better {
+        if report.status.is_usable() && better {
             match &mut self.best {
                 Some((r, s)) => {
                     *r = report.clone();

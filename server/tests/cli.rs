@@ -173,7 +173,10 @@ fn bench_trace_has_one_line_per_step_that_agrees_with_the_report() {
         .map(|l| serde_json::from_str(l).expect("one JSON object per line"))
         .collect();
     assert_eq!(steps.len() as u64, s["solves"].as_u64().unwrap());
-    let iterations: u64 = steps.iter().map(|r| r["iterations"].as_u64().unwrap()).sum();
+    let iterations: u64 = steps
+        .iter()
+        .map(|r| r["iterations"].as_u64().unwrap())
+        .sum();
     assert!(iterations > 0);
     assert_eq!(steps[0]["t"], 0.0);
     assert_eq!(steps[0]["scenario"], "straight_1.5m");
@@ -203,5 +206,8 @@ fn bench_trace_to_an_unwritable_path_is_a_clear_error() {
     );
     assert_eq!(out.status.code(), Some(2));
     let err = String::from_utf8_lossy(&out.stderr);
-    assert!(err.contains("--trace /nonexistent-dir/trace.jsonl"), "{err}");
+    assert!(
+        err.contains("--trace /nonexistent-dir/trace.jsonl"),
+        "{err}"
+    );
 }

@@ -39,6 +39,40 @@ fn warm_start_needs_fewer_iterations_than_the_cold_start() {
 }
 
 #[test]
+fn a_warm_step_stops_at_its_iteration_budget_with_a_usable_plan() {
+    // A measured state off the plan's prediction, so that the warm solve
+    // needs more than one iteration to converge.
+    let step_from_off_state = |warm_iterations: u32, warm_violation: f64| {
+        let mut c = config();
+        c.mpc.warm_iterations = warm_iterations;
+        c.mpc.warm_violation = warm_violation;
+        let mut ctl = Controller::new(c).unwrap();
+        let cold = ctl.step(&START, GOAL).unwrap();
+        let mut next = cold.plan.states[1];
+        next[5] += 0.05; // φ
+        next[7] += 0.1; // φ̇
+        ctl.step(&next, GOAL).unwrap()
+    };
+    let full = step_from_off_state(0, 0.05);
+    assert!(full.status.is_success(), "{:?}", full.status);
+    assert!(full.iterations > 1, "{}", full.iterations);
+
+    let cut = step_from_off_state(1, 10.0);
+    assert_eq!((cut.status, cut.iterations), (Status::Truncated, 1));
+    assert_eq!((cut.source, cut.solves), (CommandSource::Plan, 1));
+    assert!(!cut.restarted && !cut.deadline_missed);
+    let x1 = cut.plan.states[1];
+    assert_eq!((cut.command.v, cut.command.omega), (x1[3], x1[4]));
+
+    // No violation is small enough: the budget never stops it.
+    let strict = step_from_off_state(1, 0.0);
+    assert_eq!(
+        (strict.status, strict.iterations),
+        (full.status, full.iterations)
+    );
+}
+
+#[test]
 fn out_of_bound_measurements_are_clamped_and_reported() {
     let mut ctl = Controller::new(config()).unwrap();
     let mut x = START;

@@ -349,7 +349,8 @@ async fn a_session_reports_its_solves_goal_changes_contact_loss_and_goal_reached
     for r in &replies {
         assert!(
             r.status == pb::SolveStatus::Converged as i32
-                || r.status == pb::SolveStatus::Acceptable as i32,
+                || r.status == pb::SolveStatus::Acceptable as i32
+                || r.status == pb::SolveStatus::Truncated as i32,
             "{r:?}"
         );
     }

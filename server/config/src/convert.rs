@@ -202,6 +202,14 @@ pub fn config_from_proto(
         if let Some(it) = m.max_iter {
             mpc.max_iter = it;
         }
+        if let Some(it) = m.warm_iterations {
+            mpc.warm_iterations = it;
+        }
+        set(
+            &mut mpc.warm_violation,
+            "mpc.warm_violation",
+            m.warm_violation,
+        )?;
         mpc.hessian = match pb::Hessian::try_from(m.hessian) {
             Ok(pb::Hessian::Unspecified) => HessianStrategy::default(),
             Ok(pb::Hessian::Exact) => HessianStrategy::Exact,
@@ -304,6 +312,8 @@ pub fn config_to_proto(c: &Config) -> pb::Config {
             min_push_force: m.min_push_force,
             deadline_ms: Some(m.deadline_ms),
             max_iter: Some(m.max_iter),
+            warm_iterations: Some(m.warm_iterations),
+            warm_violation: Some(m.warm_violation),
             hessian: match m.hessian {
                 HessianStrategy::Exact => pb::Hessian::Exact,
                 HessianStrategy::LimitedMemory => pb::Hessian::LimitedMemory,
@@ -823,6 +833,8 @@ mod tests {
                 min_push_force: Some(0.1),
                 deadline_ms: Some(40.0),
                 max_iter: Some(50),
+                warm_iterations: Some(2),
+                warm_violation: Some(0.01),
                 hessian: pb::Hessian::Exact as i32,
                 tol: Some(1e-5),
                 path_weight: Some(2.5),
@@ -898,6 +910,7 @@ mod tests {
         );
         assert_eq!(m.min_push_force, Some(0.1));
         assert_eq!(m.max_iter, 50);
+        assert_eq!((m.warm_iterations, m.warm_violation), (2, 0.01));
         assert_eq!(m.hessian, HessianStrategy::Exact);
         assert_eq!(m.path_weight, 2.5);
         assert_eq!(m.path_lag_fraction, 0.25);
@@ -1158,6 +1171,22 @@ mod tests {
                     ..Default::default()
                 })),
                 "config.mpc.max_iter",
+            ),
+            (
+                // More iterations before a warm solve may stop than it may make.
+                session(mpc(pb::MpcSettings {
+                    max_iter: Some(5),
+                    warm_iterations: Some(6),
+                    ..Default::default()
+                })),
+                "config.mpc.warm_iterations",
+            ),
+            (
+                session(mpc(pb::MpcSettings {
+                    warm_violation: Some(f64::NAN),
+                    ..Default::default()
+                })),
+                "config.mpc.warm_violation",
             ),
             (
                 session(mpc(pb::MpcSettings {

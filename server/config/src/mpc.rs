@@ -81,6 +81,22 @@ pub struct MpcSettings {
     pub deadline_ms: f64,
     /// Ipopt iteration limit per solve. Default 100. Range [1, 10000].
     pub max_iter: u32,
+    /// Iterations after which a warm-started solve (from the previous
+    /// plan, or a cold-start template) stops at the first iterate whose
+    /// dynamics are violated by at most `warm_violation`, instead of
+    /// iterating on to convergence: the next step goes on from that plan
+    /// (a real-time iteration scheme). 0 runs every solve to convergence.
+    /// Default 4, chosen on the physics plant with mismatch and noise
+    /// (BENCHMARKS.md section 6, "An iteration budget for warm steps"):
+    /// the same goals reached as with no budget, at half the tail
+    /// latency; 3 left one realistic box 5 cm beside its goal. Range
+    /// [0, max_iter].
+    pub warm_iterations: u32,
+    /// Largest constraint violation (Ipopt's max-norm `inf_pr`, in the
+    /// states' units: m, rad, m/s, rad/s over one interval) of a plan a
+    /// warm solve may stop at after `warm_iterations`. Default 0.05.
+    /// Range [0, 10].
+    pub warm_violation: f64,
     /// Hessian strategy. Default `exact` (faster and more robust than the
     /// limited-memory approximation in BENCHMARKS.md).
     pub hessian: HessianStrategy,
@@ -170,6 +186,8 @@ impl Default for MpcSettings {
             min_push_force: None,
             deadline_ms: 50.0,
             max_iter: 100,
+            warm_iterations: 4,
+            warm_violation: 0.05,
             hessian: HessianStrategy::default(),
             tol: 1e-4,
             path_weight: 3.0,
@@ -237,6 +255,13 @@ impl MpcSettings {
         }
         check_range("mpc.deadline_ms", self.deadline_ms, 1.0, MAX_DEADLINE_MS)?;
         check_count("mpc.max_iter", self.max_iter as usize, 1, MAX_ITER as usize)?;
+        check_count(
+            "mpc.warm_iterations",
+            self.warm_iterations as usize,
+            0,
+            self.max_iter as usize,
+        )?;
+        check_range("mpc.warm_violation", self.warm_violation, 0.0, 10.0)?;
         check_range("mpc.tol", self.tol, 1e-15, 1.0)?;
         check_range("mpc.path_weight", self.path_weight, 0.0, 1e6)?;
         check_range("mpc.path_lag_fraction", self.path_lag_fraction, 0.0, 1.0)?;

@@ -158,6 +158,7 @@ fn mpc() -> impl Strategy<Value = pb::MpcSettings> {
             count(),
             proptest::option::of(any::<bool>()),
         ),
+        (count(), field()),
     )
         .prop_map(
             |(
@@ -174,6 +175,7 @@ fn mpc() -> impl Strategy<Value = pb::MpcSettings> {
                 (phi_max_deg, d_margin, min_push_force, deadline_ms, max_iter, hessian, tol),
                 (route_speed, route_radius, route_weight, mode, stable_contact_mu),
                 (route_finish_length, route_finish_factor, delay_periods, estimate_delay),
+                (warm_iterations, warm_violation),
             )| pb::MpcSettings {
                 horizon,
                 dt,
@@ -186,6 +188,8 @@ fn mpc() -> impl Strategy<Value = pb::MpcSettings> {
                 min_push_force,
                 deadline_ms,
                 max_iter,
+                warm_iterations,
+                warm_violation,
                 hessian,
                 tol,
                 path_weight,

@@ -30,6 +30,7 @@ pub fn solve_status(s: SolverStatus) -> pb::SolveStatus {
         SolverStatus::Acceptable => pb::SolveStatus::Acceptable,
         SolverStatus::DeadlineReached => pb::SolveStatus::DeadlineReached,
         SolverStatus::IterationLimit => pb::SolveStatus::IterationLimit,
+        SolverStatus::Truncated => pb::SolveStatus::Truncated,
         SolverStatus::Infeasible => pb::SolveStatus::Infeasible,
         SolverStatus::Failed => pb::SolveStatus::Failed,
     }
@@ -110,6 +111,7 @@ mod tests {
             SolverStatus::Acceptable,
             SolverStatus::DeadlineReached,
             SolverStatus::IterationLimit,
+            SolverStatus::Truncated,
             SolverStatus::Infeasible,
             SolverStatus::Failed,
         ] {
