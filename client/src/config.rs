@@ -121,8 +121,10 @@ impl MpcBuilder {
         max_iter: u32,
         /// Iterations after which a warm-started solve may stop (0: to convergence)
         warm_iterations: u32,
-        /// Largest dynamics violation of a plan a warm solve may stop at
-        warm_violation: f64,
+        /// Iterations after which a solve from rolled-out guesses may stop (0: to convergence)
+        cold_iterations: u32,
+        /// Largest dynamics violation of a plan a solve may stop at
+        truncate_violation: f64,
         /// Ipopt convergence tolerance
         tol: f64,
         /// Weight of the box's squared distance to the path reference

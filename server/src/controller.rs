@@ -851,9 +851,11 @@ impl Controller {
                     break;
                 }
                 self.set_guess(turn);
-                let report = self
-                    .solver
-                    .solve(Start::Primal(&self.guess), Some(deadline))?;
+                let report = self.solver.solve_with_budget(
+                    Start::Primal(&self.guess),
+                    Some(deadline),
+                    self.cold_budget(),
+                )?;
                 last_solve = report.solve_time;
                 attempts.record(&report, self.solver.solution());
             }
@@ -967,12 +969,20 @@ impl Controller {
     /// Whether a plan leaves the object nearly where it is although the
     /// goal is not reached (the turn-in-place stationary point).
     /// The iteration budget of a warm-started solve (`mpc.warm_iterations`,
-    /// `mpc.warm_violation`); none when off.
+    /// `mpc.truncate_violation`); none when off.
     fn warm_budget(&self) -> Option<IterationBudget> {
-        let mpc = &self.config.mpc;
-        (mpc.warm_iterations > 0).then_some(IterationBudget {
-            iterations: mpc.warm_iterations,
-            max_violation: mpc.warm_violation,
+        self.budget(self.config.mpc.warm_iterations)
+    }
+
+    /// The same for a solve from rolled-out guesses (`mpc.cold_iterations`).
+    fn cold_budget(&self) -> Option<IterationBudget> {
+        self.budget(self.config.mpc.cold_iterations)
+    }
+
+    fn budget(&self, iterations: u32) -> Option<IterationBudget> {
+        (iterations > 0).then_some(IterationBudget {
+            iterations,
+            max_violation: self.config.mpc.truncate_violation,
         })
     }
 

@@ -957,6 +957,8 @@ mod tests {
         // The terminal cost alone, so the plan turns as hard as the band
         // lets it (a route would set the turn).
         config.mpc.route_speed = 0.0;
+        // The optimum, not a plan stopped at the cold-start budget.
+        config.mpc.cold_iterations = 0;
         let mut c = crate::Controller::new(config).unwrap();
         let out = c.step(&x0, goal).unwrap();
         assert_eq!(out.source, crate::CommandSource::Plan, "{:?}", out.status);

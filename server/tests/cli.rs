@@ -60,7 +60,10 @@ fn plan_returns_a_command_and_the_whole_plan() {
                     "state": [0,0,0,0,0,0,0,0,0], "goal": [1.5, 0.2, 0]}"#;
     let v = json(&run(&["plan"], input));
     assert!(
-        matches!(v["status"].as_str(), Some("converged" | "acceptable")),
+        matches!(
+            v["status"].as_str(),
+            Some("converged" | "acceptable" | "truncated")
+        ),
         "{v}"
     );
     assert_eq!(v["plan"]["x"].as_array().unwrap().len(), 21);

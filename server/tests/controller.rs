@@ -10,6 +10,9 @@ fn config() -> Config {
     let mut c = Config::default();
     c.mpc.horizon = 30;
     c.mpc.deadline_ms = 5000.0;
+    // Converged cold starts: the tests below are about what follows one
+    // (warm starts, templates, fallbacks); the cold budget has its own.
+    c.mpc.cold_iterations = 0;
     c
 }
 
@@ -42,10 +45,10 @@ fn warm_start_needs_fewer_iterations_than_the_cold_start() {
 fn a_warm_step_stops_at_its_iteration_budget_with_a_usable_plan() {
     // A measured state off the plan's prediction, so that the warm solve
     // needs more than one iteration to converge.
-    let step_from_off_state = |warm_iterations: u32, warm_violation: f64| {
+    let step_from_off_state = |warm_iterations: u32, truncate_violation: f64| {
         let mut c = config();
         c.mpc.warm_iterations = warm_iterations;
-        c.mpc.warm_violation = warm_violation;
+        c.mpc.truncate_violation = truncate_violation;
         let mut ctl = Controller::new(c).unwrap();
         let cold = ctl.step(&START, GOAL).unwrap();
         let mut next = cold.plan.states[1];
@@ -70,6 +73,22 @@ fn a_warm_step_stops_at_its_iteration_budget_with_a_usable_plan() {
         (strict.status, strict.iterations),
         (full.status, full.iterations)
     );
+}
+
+#[test]
+fn a_cold_step_stops_at_its_budget_and_the_warm_steps_go_on_from_its_plan() {
+    let mut c = config();
+    c.mpc.cold_iterations = 3;
+    c.mpc.truncate_violation = 10.0;
+    let mut ctl = Controller::new(c).unwrap();
+    let cold = ctl.step(&START, GOAL).unwrap();
+    assert_eq!((cold.status, cold.iterations), (Status::Truncated, 3));
+    assert_eq!((cold.source, cold.solves), (CommandSource::Plan, 1));
+    assert!(cold.restarted);
+    // The next step is a warm start from that plan, not another restart.
+    let warm = ctl.step(&cold.plan.states[1], GOAL).unwrap();
+    assert!(!warm.restarted, "{:?}", warm.status);
+    assert_eq!(warm.source, CommandSource::Plan);
 }
 
 #[test]

@@ -205,10 +205,13 @@ pub fn config_from_proto(
         if let Some(it) = m.warm_iterations {
             mpc.warm_iterations = it;
         }
+        if let Some(it) = m.cold_iterations {
+            mpc.cold_iterations = it;
+        }
         set(
-            &mut mpc.warm_violation,
-            "mpc.warm_violation",
-            m.warm_violation,
+            &mut mpc.truncate_violation,
+            "mpc.truncate_violation",
+            m.truncate_violation,
         )?;
         mpc.hessian = match pb::Hessian::try_from(m.hessian) {
             Ok(pb::Hessian::Unspecified) => HessianStrategy::default(),
@@ -313,7 +316,8 @@ pub fn config_to_proto(c: &Config) -> pb::Config {
             deadline_ms: Some(m.deadline_ms),
             max_iter: Some(m.max_iter),
             warm_iterations: Some(m.warm_iterations),
-            warm_violation: Some(m.warm_violation),
+            cold_iterations: Some(m.cold_iterations),
+            truncate_violation: Some(m.truncate_violation),
             hessian: match m.hessian {
                 HessianStrategy::Exact => pb::Hessian::Exact,
                 HessianStrategy::LimitedMemory => pb::Hessian::LimitedMemory,
@@ -834,7 +838,8 @@ mod tests {
                 deadline_ms: Some(40.0),
                 max_iter: Some(50),
                 warm_iterations: Some(2),
-                warm_violation: Some(0.01),
+                cold_iterations: Some(7),
+                truncate_violation: Some(0.01),
                 hessian: pb::Hessian::Exact as i32,
                 tol: Some(1e-5),
                 path_weight: Some(2.5),
@@ -910,7 +915,10 @@ mod tests {
         );
         assert_eq!(m.min_push_force, Some(0.1));
         assert_eq!(m.max_iter, 50);
-        assert_eq!((m.warm_iterations, m.warm_violation), (2, 0.01));
+        assert_eq!(
+            (m.warm_iterations, m.cold_iterations, m.truncate_violation),
+            (2, 7, 0.01)
+        );
         assert_eq!(m.hessian, HessianStrategy::Exact);
         assert_eq!(m.path_weight, 2.5);
         assert_eq!(m.path_lag_fraction, 0.25);
@@ -1183,10 +1191,18 @@ mod tests {
             ),
             (
                 session(mpc(pb::MpcSettings {
-                    warm_violation: Some(f64::NAN),
+                    max_iter: Some(5),
+                    cold_iterations: Some(6),
                     ..Default::default()
                 })),
-                "config.mpc.warm_violation",
+                "config.mpc.cold_iterations",
+            ),
+            (
+                session(mpc(pb::MpcSettings {
+                    truncate_violation: Some(f64::NAN),
+                    ..Default::default()
+                })),
+                "config.mpc.truncate_violation",
             ),
             (
                 session(mpc(pb::MpcSettings {

@@ -83,7 +83,7 @@ pub struct MpcSettings {
     pub max_iter: u32,
     /// Iterations after which a warm-started solve (from the previous
     /// plan, or a cold-start template) stops at the first iterate whose
-    /// dynamics are violated by at most `warm_violation`, instead of
+    /// dynamics are violated by at most `truncate_violation`, instead of
     /// iterating on to convergence: the next step goes on from that plan
     /// (a real-time iteration scheme). 0 runs every solve to convergence.
     /// Default 4, chosen on the physics plant with mismatch and noise
@@ -92,11 +92,20 @@ pub struct MpcSettings {
     /// latency; 3 left one realistic box 5 cm beside its goal. Range
     /// [0, max_iter].
     pub warm_iterations: u32,
+    /// The same for a solve from rolled-out guesses (a cold start without
+    /// a template, a moved goal, a restart of a parked plan): it stops at
+    /// the first iterate from this one on within `truncate_violation`, and
+    /// the warm steps after it go on from its plan. 0 runs such solves to
+    /// convergence. Default 6, chosen on the physics plant (BENCHMARKS.md
+    /// section 6, "An iteration budget for warm steps"): the first step in
+    /// about half the time (18 against 34 ms), the same goals reached; 4
+    /// lost two realistic goals. Range [0, max_iter].
+    pub cold_iterations: u32,
     /// Largest constraint violation (Ipopt's max-norm `inf_pr`, in the
     /// states' units: m, rad, m/s, rad/s over one interval) of a plan a
-    /// warm solve may stop at after `warm_iterations`. Default 0.05.
-    /// Range [0, 10].
-    pub warm_violation: f64,
+    /// solve may stop at after `warm_iterations` or `cold_iterations`.
+    /// Default 0.05. Range [0, 10].
+    pub truncate_violation: f64,
     /// Hessian strategy. Default `exact` (faster and more robust than the
     /// limited-memory approximation in BENCHMARKS.md).
     pub hessian: HessianStrategy,
@@ -187,7 +196,8 @@ impl Default for MpcSettings {
             deadline_ms: 50.0,
             max_iter: 100,
             warm_iterations: 4,
-            warm_violation: 0.05,
+            cold_iterations: 6,
+            truncate_violation: 0.05,
             hessian: HessianStrategy::default(),
             tol: 1e-4,
             path_weight: 3.0,
@@ -261,7 +271,13 @@ impl MpcSettings {
             0,
             self.max_iter as usize,
         )?;
-        check_range("mpc.warm_violation", self.warm_violation, 0.0, 10.0)?;
+        check_count(
+            "mpc.cold_iterations",
+            self.cold_iterations as usize,
+            0,
+            self.max_iter as usize,
+        )?;
+        check_range("mpc.truncate_violation", self.truncate_violation, 0.0, 10.0)?;
         check_range("mpc.tol", self.tol, 1e-15, 1.0)?;
         check_range("mpc.path_weight", self.path_weight, 0.0, 1e6)?;
         check_range("mpc.path_lag_fraction", self.path_lag_fraction, 0.0, 1.0)?;

@@ -158,7 +158,7 @@ fn mpc() -> impl Strategy<Value = pb::MpcSettings> {
             count(),
             proptest::option::of(any::<bool>()),
         ),
-        (count(), field()),
+        (count(), count(), field()),
     )
         .prop_map(
             |(
@@ -175,7 +175,7 @@ fn mpc() -> impl Strategy<Value = pb::MpcSettings> {
                 (phi_max_deg, d_margin, min_push_force, deadline_ms, max_iter, hessian, tol),
                 (route_speed, route_radius, route_weight, mode, stable_contact_mu),
                 (route_finish_length, route_finish_factor, delay_periods, estimate_delay),
-                (warm_iterations, warm_violation),
+                (warm_iterations, cold_iterations, truncate_violation),
             )| pb::MpcSettings {
                 horizon,
                 dt,
@@ -189,7 +189,8 @@ fn mpc() -> impl Strategy<Value = pb::MpcSettings> {
                 deadline_ms,
                 max_iter,
                 warm_iterations,
-                warm_violation,
+                cold_iterations,
+                truncate_violation,
                 hessian,
                 tol,
                 path_weight,
