@@ -101,9 +101,11 @@ pub struct MpcSettings {
     /// about half the time (18 against 34 ms), the same goals reached; 4
     /// lost two realistic goals. Range [0, max_iter].
     pub cold_iterations: u32,
-    /// Largest constraint violation (Ipopt's max-norm `inf_pr`, in the
-    /// states' units: m, rad, m/s, rad/s over one interval) of a plan a
-    /// solve may stop at after `warm_iterations` or `cold_iterations`.
+    /// Largest constraint violation of a plan a solve may stop at after
+    /// `warm_iterations` or `cold_iterations`: Ipopt's max-norm `inf_pr`,
+    /// which is in the states' units (m, rad, m/s, rad/s over one interval)
+    /// wherever Ipopt's gradient-based scaling leaves a dynamics row
+    /// unscaled (a row whose largest gradient is below 100).
     /// Default 0.05. Range [0, 10].
     pub truncate_violation: f64,
     /// Hessian strategy. Default `exact` (faster and more robust than the
