@@ -628,28 +628,17 @@ mod tests {
     }
 
     #[test]
-    fn a_fit_costs_well_under_a_millisecond() {
+    fn a_long_push_is_fitted_on_most_of_its_steps() {
+        // What a fit costs is a benchmark figure (BENCHMARKS.md section 4,
+        // "Online friction adaptation"), not a test's: this checks that a
+        // long noisy push keeps the estimator fitting, step after step.
         let nominal = model(0.4);
         let states = observed_push(&model(0.5), 300, (0.002, 0.5f64.to_radians()), 3);
         let mut e = FrictionEstimator::new(settings(), &nominal, DT, 1);
-        let started = std::time::Instant::now();
-        let mut fits = 0;
-        let mut longest = std::time::Duration::ZERO;
-        for x in &states {
-            let t = std::time::Instant::now();
-            fits += usize::from(e.observe(x).fitted);
-            longest = longest.max(t.elapsed());
-        }
-        let per_step = started.elapsed().as_secs_f64() / states.len() as f64;
+        let fits: usize = states
+            .iter()
+            .map(|x| usize::from(e.observe(x).fitted))
+            .sum();
         assert!(fits > 150, "{fits} fits");
-        eprintln!(
-            "{:.3} ms per step, longest {:.3} ms",
-            per_step * 1e3,
-            longest.as_secs_f64() * 1e3
-        );
-        // Generous for a debug build on a loaded machine; the release
-        // figure is in BENCHMARKS.md.
-        assert!(longest.as_secs_f64() < 20e-3, "{longest:?}");
-        assert!(per_step < 5e-3, "{:.3} ms per step", per_step * 1e3);
     }
 }
