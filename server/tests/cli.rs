@@ -113,21 +113,26 @@ fn bad_input_is_one_line_naming_the_field_with_exit_code_2() {
     }
 }
 
+/// `bench --json` of straight_1.5m on the model plant's nominal row, with
+/// `extra` arguments.
+fn bench_straight(extra: &[&str]) -> serde_json::Value {
+    let mut args = vec![
+        "bench",
+        "--json",
+        "--scenario",
+        "straight_1.5m",
+        "--plant",
+        "model",
+        "--rows",
+        "nominal",
+    ];
+    args.extend_from_slice(extra);
+    json(&run(&args, ""))
+}
+
 #[test]
 fn bench_json_reports_every_field() {
-    let v = json(&run(
-        &[
-            "bench",
-            "--json",
-            "--scenario",
-            "straight_1.5m",
-            "--plant",
-            "model",
-            "--rows",
-            "nominal",
-        ],
-        "",
-    ));
+    let v = bench_straight(&[]);
     assert_eq!(v["scenarios"].as_array().unwrap().len(), 1);
     let s = &v["scenarios"][0];
     assert_eq!(s["name"], "straight_1.5m");
@@ -153,21 +158,7 @@ fn bench_trace_has_one_line_per_step_that_agrees_with_the_report() {
     let dir = std::env::temp_dir().join(format!("freepush-trace-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let path = dir.join("trace.jsonl");
-    let v = json(&run(
-        &[
-            "bench",
-            "--json",
-            "--scenario",
-            "straight_1.5m",
-            "--plant",
-            "model",
-            "--rows",
-            "nominal",
-            "--trace",
-            path.to_str().unwrap(),
-        ],
-        "",
-    ));
+    let v = bench_straight(&["--trace", path.to_str().unwrap()]);
     let s = &v["scenarios"][0];
     let text = std::fs::read_to_string(&path).unwrap();
     std::fs::remove_dir_all(&dir).unwrap();
