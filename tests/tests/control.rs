@@ -231,6 +231,7 @@ async fn a_client_that_disconnects_mid_solve_frees_its_session() {
                 .hessian(Hessian::LimitedMemory)
                 .tol(1e-12) // the least allowed
                 .max_iter(10_000) // the most allowed
+                .cold_iterations(0) // no budget: it runs on
                 .deadline_ms(deadline_ms)
         })
         .build();

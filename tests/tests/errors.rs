@@ -257,7 +257,7 @@ async fn bad_inputs_get_their_documented_status_and_the_server_keeps_serving() {
     assert!(
         matches!(
             status.as_str(),
-            "converged" | "acceptable" | "deadline_reached"
+            "converged" | "acceptable" | "truncated" | "deadline_reached"
         ),
         "{status}"
     );

@@ -309,7 +309,7 @@ fn bad_configs() -> Vec<(&'static str, pb::Config, &'static str)> {
 }
 
 /// The hardest Plan there is: the largest horizon and iteration limit,
-/// a tolerance out of reach and the longest budget.
+/// no iteration budget, a tolerance out of reach and the longest deadline.
 fn hardest_plan() -> pb::PlanRequest {
     pb::PlanRequest {
         config: Some(
@@ -319,6 +319,7 @@ fn hardest_plan() -> pb::PlanRequest {
                         .hessian(Hessian::LimitedMemory)
                         .tol(1e-15)
                         .max_iter(10_000)
+                        .cold_iterations(0)
                         .deadline_ms(freepush_config::mpc::MAX_DEADLINE_MS)
                 })
                 .build(),

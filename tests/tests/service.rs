@@ -146,9 +146,13 @@ async fn plan_is_the_in_process_cold_solve_and_simulate_the_model_integrator() {
         "{:?}",
         cold.json
     );
-    // A solved plan (the tracking problem of a route can stop at Ipopt's
-    // acceptable level), the same as in process.
-    let solved = [pb::SolveStatus::Converged, pb::SolveStatus::Acceptable];
+    // A usable plan (the tracking problem of a route can stop at Ipopt's
+    // acceptable level, a cold start at its budget), the same as in process.
+    let solved = [
+        pb::SolveStatus::Converged,
+        pb::SolveStatus::Acceptable,
+        pb::SolveStatus::Truncated,
+    ];
     assert!(
         solved.iter().any(|s| *s as i32 == reply.status),
         "{reply:?}"
@@ -156,6 +160,7 @@ async fn plan_is_the_in_process_cold_solve_and_simulate_the_model_integrator() {
     let status = pb::SolveStatus::try_from(reply.status).unwrap();
     let name = match status {
         pb::SolveStatus::Converged => "converged",
+        pb::SolveStatus::Truncated => "truncated",
         _ => "acceptable",
     };
     assert_eq!(cold.json["status"], name, "{:?}", cold.json);

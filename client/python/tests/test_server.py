@@ -29,7 +29,8 @@ def test_health_says_serving(client: freepush.Client) -> None:
 
 def test_plan_pushes_towards_the_goal(client: freepush.Client) -> None:
     reply = client.plan({"mpc": {"horizon": 20}}, AT_REST_IN_CONTACT, (CONTACT_X + 1.2, 0.0))
-    assert freepush.enum_name(reply, "status") in ("converged", "acceptable")
+    # A plan is a cold start, which stops at mpc.cold_iterations once usable.
+    assert freepush.enum_name(reply, "status") in ("converged", "acceptable", "truncated")
     assert reply.v > 0.0
     assert reply.iterations > 0 and reply.solve_time_us > 0
     assert math.isfinite(reply.cost)
