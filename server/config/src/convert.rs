@@ -1181,18 +1181,15 @@ mod tests {
                 "config.mpc.max_iter",
             ),
             (
-                // More iterations before a warm solve may stop than it may make.
                 session(mpc(pb::MpcSettings {
-                    max_iter: Some(5),
-                    warm_iterations: Some(6),
+                    warm_iterations: Some(10_001),
                     ..Default::default()
                 })),
                 "config.mpc.warm_iterations",
             ),
             (
                 session(mpc(pb::MpcSettings {
-                    max_iter: Some(5),
-                    cold_iterations: Some(6),
+                    cold_iterations: Some(u32::MAX),
                     ..Default::default()
                 })),
                 "config.mpc.cold_iterations",

@@ -90,7 +90,7 @@ pub struct MpcSettings {
     /// (BENCHMARKS.md section 6, "An iteration budget for warm steps"):
     /// the same goals reached as with no budget, at half the tail
     /// latency; 3 left one realistic box 5 cm beside its goal. Range
-    /// [0, max_iter].
+    /// [0, 10000]; at or above `max_iter` it has no effect.
     pub warm_iterations: u32,
     /// The same for a solve from rolled-out guesses (a cold start without
     /// a template, a moved goal, a restart of a parked plan): it stops at
@@ -99,7 +99,8 @@ pub struct MpcSettings {
     /// convergence. Default 6, chosen on the physics plant (BENCHMARKS.md
     /// section 6, "An iteration budget for warm steps"): the first step in
     /// about half the time (18 against 34 ms), the same goals reached; 4
-    /// lost two realistic goals. Range [0, max_iter].
+    /// lost two realistic goals. Range [0, 10000]; at or above `max_iter`
+    /// it has no effect.
     pub cold_iterations: u32,
     /// Largest constraint violation of a plan a solve may stop at after
     /// `warm_iterations` or `cold_iterations`: Ipopt's max-norm `inf_pr`,
@@ -267,17 +268,20 @@ impl MpcSettings {
         }
         check_range("mpc.deadline_ms", self.deadline_ms, 1.0, MAX_DEADLINE_MS)?;
         check_count("mpc.max_iter", self.max_iter as usize, 1, MAX_ITER as usize)?;
+        // Not bounded by max_iter: a budget at or above it never stops a
+        // solve before max_iter does, and a configuration that lowers
+        // max_iter alone stays valid.
         check_count(
             "mpc.warm_iterations",
             self.warm_iterations as usize,
             0,
-            self.max_iter as usize,
+            MAX_ITER as usize,
         )?;
         check_count(
             "mpc.cold_iterations",
             self.cold_iterations as usize,
             0,
-            self.max_iter as usize,
+            MAX_ITER as usize,
         )?;
         check_range("mpc.truncate_violation", self.truncate_violation, 0.0, 10.0)?;
         check_range("mpc.tol", self.tol, 1e-15, 1.0)?;
@@ -310,5 +314,35 @@ impl MpcSettings {
     /// Bound on |φ|, rad.
     pub fn phi_max(&self) -> f64 {
         self.phi_max_deg.to_radians()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn lowering_max_iter_alone_keeps_the_iteration_budgets_valid() {
+        let m = MpcSettings {
+            max_iter: 3,
+            ..MpcSettings::default()
+        };
+        assert!(m.warm_iterations > m.max_iter && m.cold_iterations > m.max_iter);
+        assert_eq!(m.validate(), Ok(()));
+        let off = MpcSettings {
+            warm_iterations: 0,
+            cold_iterations: 0,
+            truncate_violation: 0.0,
+            ..MpcSettings::default()
+        };
+        assert_eq!(off.validate(), Ok(()));
+        let too_many = MpcSettings {
+            warm_iterations: MAX_ITER + 1,
+            ..MpcSettings::default()
+        };
+        assert_eq!(
+            too_many.validate().unwrap_err().field,
+            "mpc.warm_iterations"
+        );
     }
 }
