@@ -264,7 +264,7 @@ struct TraceRecord<'a> {
     /// The command sent `(v, ω)`.
     v: f64,
     omega: f64,
-    source: &'static str,
+    source: String,
     status: &'static str,
     iterations: u32,
     solves: u32,
@@ -278,15 +278,6 @@ struct TraceRecord<'a> {
     /// Path scenarios: the true box's distance to the path, m.
     lateral_error_m: Option<f64>,
     delay_periods: usize,
-}
-
-fn source_name(source: crate::controller::CommandSource) -> &'static str {
-    use crate::controller::CommandSource as S;
-    match source {
-        S::Plan => "plan",
-        S::PreviousPlan => "previous_plan",
-        S::Stop => "stop",
-    }
 }
 
 /// Writes the steps of `out` to `trace`, one JSON object per line.
@@ -307,7 +298,7 @@ fn write_trace(
             state: s.state,
             v: s.output.command.v,
             omega: s.output.command.omega,
-            source: source_name(s.output.source),
+            source: crate::service::convert::command_source(s.output.source).short_name(),
             status: s.output.status.as_str(),
             iterations: s.output.iterations,
             solves: s.output.solves,

@@ -966,8 +966,6 @@ impl Controller {
         }
     }
 
-    /// Whether a plan leaves the object nearly where it is although the
-    /// goal is not reached (the turn-in-place stationary point).
     /// The iteration budget of a warm-started solve (`mpc.warm_iterations`,
     /// `mpc.truncate_violation`); none when off.
     fn warm_budget(&self) -> Option<IterationBudget> {
@@ -986,6 +984,8 @@ impl Controller {
         })
     }
 
+    /// Whether a plan leaves the object nearly where it is although the
+    /// goal is not reached (the turn-in-place stationary point).
     fn is_stuck(&self, w: &[f64]) -> bool {
         let p = self.solver.problem();
         let model = p.model();

@@ -89,7 +89,7 @@ pub struct MpcSettings {
     /// Default 4, chosen on the physics plant with mismatch and noise
     /// (BENCHMARKS.md section 6, "An iteration budget for warm steps"):
     /// the same goals reached as with no budget, at half the tail
-    /// latency; 3 left one realistic box 5 cm beside its goal. Range
+    /// latency; 3 left one realistic box 4–6 cm beside its goal. Range
     /// [0, 10000]; at or above `max_iter` it has no effect.
     pub warm_iterations: u32,
     /// The same for a solve from rolled-out guesses (a cold start without

@@ -527,6 +527,19 @@ impl Drop for Pin {
     }
 }
 
+/// The load a session of `config` puts on a worker, opened at `now`: its
+/// horizon and period, the defaults where the configuration leaves them.
+fn session_load(config: &freepush_proto::v1::Config, now: Instant) -> SessionLoad {
+    let defaults = freepush_config::MpcSettings::default();
+    let mpc = config.mpc.as_ref();
+    SessionLoad::new(
+        now,
+        mpc.and_then(|m| m.horizon)
+            .unwrap_or(defaults.horizon as u32),
+        mpc.and_then(|m| m.dt).unwrap_or(defaults.dt),
+    )
+}
+
 impl Pool {
     /// Starts `n` workers and waits until each answers a ping.
     pub async fn start(
@@ -637,20 +650,16 @@ impl Pool {
         session: u64,
         config: freepush_proto::v1::Config,
     ) -> Result<Pin, WorkerError> {
-        let mpc = config.mpc.clone().unwrap_or_default();
-        let defaults = freepush_config::MpcSettings::default();
-        let budget_ms = mpc
-            .deadline_ms
+        let budget_ms = config
+            .mpc
+            .as_ref()
+            .and_then(|m| m.deadline_ms)
             .unwrap_or(freepush_config::mpc::MAX_DEADLINE_MS);
         let slot = {
             let _placing = lock(&self.placing);
             let now = Instant::now();
             let cost = self.interval_cost_ms();
-            let load = SessionLoad::new(
-                now,
-                mpc.horizon.unwrap_or(defaults.horizon as u32),
-                mpc.dt.unwrap_or(defaults.dt),
-            );
+            let load = session_load(&config, now);
             let loads: Vec<WorkerLoad> = self
                 .slots
                 .iter()
@@ -674,15 +683,13 @@ impl Pool {
         session: u64,
         config: freepush_proto::v1::Config,
     ) -> Result<Pin, WorkerError> {
-        let mpc = config.mpc.clone().unwrap_or_default();
-        let defaults = freepush_config::MpcSettings::default();
         let slot = self.slots[index].clone();
-        let load = SessionLoad::new(
-            Instant::now(),
-            mpc.horizon.unwrap_or(defaults.horizon as u32),
-            mpc.dt.unwrap_or(defaults.dt),
-        );
-        let budget_ms = mpc.deadline_ms.unwrap_or(defaults.deadline_ms);
+        let load = session_load(&config, Instant::now());
+        let budget_ms = config
+            .mpc
+            .as_ref()
+            .and_then(|m| m.deadline_ms)
+            .unwrap_or(freepush_config::MpcSettings::default().deadline_ms);
         lock(&slot.queue).open(session, budget_ms, load);
         self.pin(slot, session, config).await
     }
