@@ -81,6 +81,41 @@ struct Callbacks<P> {
     /// calling the problem, and the intermediate callback stops Ipopt.
     panic: Option<String>,
     progress: Progress,
+    /// The constraint Jacobian at the last point it was evaluated in this solve: Ipopt asks
+    /// for it more than once at the same point (its gradient-based scaling, then the first
+    /// iterate), and that evaluation is one of the costliest of a step.
+    jac_memo: JacobianMemo,
+}
+
+/// The last Jacobian a solve evaluated, and where; `valid` is cleared when a solve starts,
+/// since the problem's data (its initial state, goal, references) may have changed since.
+#[derive(Default)]
+struct JacobianMemo {
+    valid: bool,
+    x: Vec<f64>,
+    values: Vec<f64>,
+}
+
+impl JacobianMemo {
+    /// The memoised values if they were evaluated at exactly `x` in this solve.
+    fn lookup(&self, x: &[f64]) -> Option<&[f64]> {
+        let same = self.valid
+            && self.x.len() == x.len()
+            && self
+                .x
+                .iter()
+                .zip(x)
+                .all(|(a, b)| a.to_bits() == b.to_bits());
+        same.then_some(self.values.as_slice())
+    }
+
+    fn store(&mut self, x: &[f64], values: &[f64]) {
+        self.x.clear();
+        self.x.extend_from_slice(x);
+        self.values.clear();
+        self.values.extend_from_slice(values);
+        self.valid = true;
+    }
 }
 
 /// One Ipopt instance solving one [`Problem`] repeatedly. See the crate docs for the thread rule.
@@ -185,6 +220,7 @@ impl<P: Problem> Solver<P> {
             longest_iteration: Duration::ZERO,
             panic: None,
             progress: Progress::NONE,
+            jac_memo: JacobianMemo::default(),
         };
 
         let _lock = ipopt_lock();
@@ -462,6 +498,7 @@ impl<P: Problem> Solver<P> {
         self.cb.longest_iteration = Duration::ZERO;
         self.cb.panic = None;
         self.cb.progress = Progress::NONE;
+        self.cb.jac_memo.valid = false;
 
         // SAFETY: `raw` is valid; cnlp's buffers have length n since `new` (cnlp_init_solution).
         unsafe {
@@ -756,8 +793,18 @@ unsafe extern "C" fn eval_jac_g_cb<P: Problem>(
             }
             true
         } else {
-            cb.problem
-                .jacobian_values(slice(x, n as usize), new_x != 0, slice_mut(values, nnz))
+            let (x, values) = (slice(x, n as usize), slice_mut(values, nnz));
+            if let Some(memo) = cb.jac_memo.lookup(x) {
+                values.copy_from_slice(memo);
+                return true;
+            }
+            let ok = cb.problem.jacobian_values(x, new_x != 0, values);
+            if ok {
+                cb.jac_memo.store(x, values);
+            } else {
+                cb.jac_memo.valid = false;
+            }
+            ok
         }
     })
 }
@@ -941,6 +988,22 @@ mod tests {
         let cut = solver.solve(Start::Cold, Some(deadline)).unwrap();
         assert_eq!(cut.status, Status::DeadlineReached, "{cut:?}");
         assert_eq!(cut.iterations, 1, "{cut:?}");
+    }
+
+    #[test]
+    fn the_jacobian_memo_answers_only_for_the_same_point_in_the_same_solve() {
+        let mut memo = JacobianMemo::default();
+        assert!(memo.lookup(&[1.0, 2.0]).is_none());
+        memo.store(&[1.0, 2.0], &[3.0, 4.0, 5.0]);
+        assert_eq!(memo.lookup(&[1.0, 2.0]), Some(&[3.0, 4.0, 5.0][..]));
+        assert!(memo.lookup(&[1.0, 2.0 + 1e-15]).is_none());
+        assert!(memo.lookup(&[1.0]).is_none());
+        // -0.0 == 0.0, but the problem may tell them apart: only identical bits match.
+        memo.store(&[0.0], &[1.0]);
+        assert!(memo.lookup(&[-0.0]).is_none());
+        // A new solve (the problem's data may have changed) starts with no memo.
+        memo.valid = false;
+        assert!(memo.lookup(&[0.0]).is_none());
     }
 
     #[test]

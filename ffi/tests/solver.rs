@@ -608,3 +608,104 @@ fn solver_is_send_and_solves_serialize() {
         assert_eq!(x.len(), 4);
     }
 }
+
+/// min (x₀ − 1)² + (x₁ − 2)² s.t. c·x₀ + x₁ = b: a constraint Jacobian that depends on the
+/// parameter `c`, which a caller may change between solves, and a count of its evaluations.
+struct TiltedLine {
+    c: f64,
+    b: f64,
+    jacobian_evals: usize,
+}
+
+impl TiltedLine {
+    /// The optimum: the projection of (1, 2) on the line.
+    fn optimum(&self) -> [f64; 2] {
+        let t = (self.c + 2.0 - self.b) / (self.c * self.c + 1.0);
+        [1.0 - t * self.c, 2.0 - t]
+    }
+}
+
+impl freepush_ipopt::Problem for TiltedLine {
+    fn num_variables(&self) -> usize {
+        2
+    }
+    fn num_constraints(&self) -> usize {
+        1
+    }
+    fn variable_bounds(&self, lower: &mut [f64], upper: &mut [f64]) {
+        lower.fill(-10.0);
+        upper.fill(10.0);
+    }
+    fn constraint_bounds(&self, lower: &mut [f64], upper: &mut [f64]) {
+        lower[0] = self.b;
+        upper[0] = self.b;
+    }
+    fn initial_point(&self, x: &mut [f64]) {
+        x.fill(0.0);
+    }
+    fn objective(&mut self, x: &[f64], _: bool) -> Option<f64> {
+        Some((x[0] - 1.0).powi(2) + (x[1] - 2.0).powi(2))
+    }
+    fn objective_gradient(&mut self, x: &[f64], _: bool, g: &mut [f64]) -> bool {
+        g[0] = 2.0 * (x[0] - 1.0);
+        g[1] = 2.0 * (x[1] - 2.0);
+        true
+    }
+    fn constraints(&mut self, x: &[f64], _: bool, g: &mut [f64]) -> bool {
+        g[0] = self.c * x[0] + x[1];
+        true
+    }
+    fn jacobian_structure(&self) -> Vec<(usize, usize)> {
+        vec![(0, 0), (0, 1)]
+    }
+    fn jacobian_values(&mut self, _: &[f64], _: bool, v: &mut [f64]) -> bool {
+        self.jacobian_evals += 1;
+        v[0] = self.c;
+        v[1] = 1.0;
+        true
+    }
+    fn hessian_structure(&self) -> Vec<(usize, usize)> {
+        vec![(0, 0), (1, 1)]
+    }
+    fn hessian_values(
+        &mut self,
+        _: &[f64],
+        _: bool,
+        obj_factor: f64,
+        _: &[f64],
+        _: bool,
+        v: &mut [f64],
+    ) -> bool {
+        v.fill(2.0 * obj_factor);
+        true
+    }
+}
+
+#[test]
+fn the_jacobian_is_evaluated_once_per_point_and_never_reused_across_solves() {
+    let problem = TiltedLine {
+        c: 1.0,
+        b: 1.0,
+        jacobian_evals: 0,
+    };
+    let mut solver = Solver::new(problem, &Options::default()).unwrap();
+    let mut start = vec![0.5, 0.5];
+    for c in [1.0, 3.0, -2.0] {
+        solver.problem_mut().c = c;
+        solver.problem_mut().jacobian_evals = 0;
+        // Each solve starts where the one before ended, near the point of its last Jacobian,
+        // which belongs to another line.
+        let report = solver.solve(Start::Primal(&start), None).unwrap();
+        start.clone_from(&solver.solution().x);
+        assert_eq!(report.status, Status::Converged, "c = {c}: {report:?}");
+        assert_close(&solver.solution().x, &solver.problem().optimum(), 1e-6);
+        // Ipopt asks for the Jacobian at its starting point twice (its scaling, then the
+        // first iterate) and once per iterate after it: one evaluation per iterate.
+        let iterates = report.iterations as usize + 1;
+        let evals = solver.problem().jacobian_evals;
+        assert!(
+            evals <= iterates,
+            "c = {c}: {evals} evaluations for {iterates} iterates"
+        );
+    }
+}
