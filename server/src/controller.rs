@@ -250,7 +250,8 @@ pub struct Controller {
     route_goal: Option<[f64; 3]>,
     /// How the pose goal `route_goal` is planned.
     route: Route,
-    /// Converged cold starts, the start of later ones towards similar goals;
+    /// Usable cold starts (converged, or stopped at their iteration budget),
+    /// the start of later ones towards similar goals;
     /// shared by the controllers of one configuration in a worker.
     templates: Arc<Mutex<Templates>>,
     /// Online friction adaptation, when on.
@@ -897,9 +898,12 @@ impl Controller {
             out.status = report.status;
             out.cost = report.objective;
             out.plan = plan.clone();
-            // A converged cold start that moves the box is a template for
-            // later ones (a stuck plan would teach them to stay put).
-            if let Some(key) = key.filter(|_| report.status == Status::Converged) {
+            // A cold start that converged, or stopped at its budget with a
+            // usable plan, and that moves the box is a template for later
+            // ones (a stuck plan would teach them to stay put).
+            if let Some(key) =
+                key.filter(|_| matches!(report.status, Status::Converged | Status::Truncated))
+            {
                 if !self.is_stuck(&solution.x) {
                     self.templates().insert(key, &solution);
                 }
