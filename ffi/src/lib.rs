@@ -178,8 +178,9 @@ pub enum Start<'a> {
     WarmFromLast,
 }
 
-/// Primal-dual point: what Ipopt returned, and what a warm start needs.
-#[derive(Clone, Debug, Default)]
+/// Primal-dual point: what Ipopt returned, and what a warm start needs. `clone_from` reuses
+/// the buffers, so copying into a kept `Solution` of the same sizes does not allocate.
+#[derive(Debug, Default)]
 pub struct Solution {
     /// Primal variables, length n.
     pub x: Vec<f64>,
@@ -190,6 +191,24 @@ pub struct Solution {
     pub z_lower: Vec<f64>,
     /// Upper bound multipliers, length n (>= 0; 0 where there is no upper bound).
     pub z_upper: Vec<f64>,
+}
+
+impl Clone for Solution {
+    fn clone(&self) -> Self {
+        Self {
+            x: self.x.clone(),
+            lambda: self.lambda.clone(),
+            z_lower: self.z_lower.clone(),
+            z_upper: self.z_upper.clone(),
+        }
+    }
+
+    fn clone_from(&mut self, source: &Self) {
+        self.x.clone_from(&source.x);
+        self.lambda.clone_from(&source.lambda);
+        self.z_lower.clone_from(&source.z_lower);
+        self.z_upper.clone_from(&source.z_upper);
+    }
 }
 
 /// Outcome of a solve, coarse. The raw Ipopt code is in [`SolveReport::ipopt_status`].

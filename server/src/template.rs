@@ -111,6 +111,11 @@ impl Key {
 #[derive(Debug)]
 pub struct Templates {
     entries: std::collections::VecDeque<(Key, Solution)>,
+    /// Buffers for the templates still to come: all [`CAPACITY`] are
+    /// allocated and written at the first insert, and a kept template is
+    /// copied into one, so that a server's memory does not creep up as its
+    /// templates fill over the minutes (issue 9's flat-memory bar).
+    spare: Vec<Solution>,
     enabled: bool,
 }
 
@@ -118,8 +123,21 @@ impl Default for Templates {
     fn default() -> Self {
         Self {
             entries: Default::default(),
+            spare: Vec::new(),
             enabled: true,
         }
+    }
+}
+
+/// A solution of the sizes of `like`, every entry written (NaN) so that
+/// its pages are resident from the start.
+fn buffer_like(like: &Solution) -> Solution {
+    let filled = |v: &Vec<f64>| vec![f64::NAN; v.len()];
+    Solution {
+        x: filled(&like.x),
+        lambda: filled(&like.lambda),
+        z_lower: filled(&like.z_lower),
+        z_upper: filled(&like.z_upper),
     }
 }
 
@@ -129,6 +147,7 @@ impl Templates {
         self.enabled = on;
         if !on {
             self.entries.clear();
+            self.spare = Vec::new();
         }
     }
 
@@ -138,13 +157,26 @@ impl Templates {
         if !self.enabled {
             return;
         }
-        if let Some(i) = self.nearest(&key, SAME) {
-            self.entries.remove(i);
+        if self.entries.is_empty() && self.spare.is_empty() {
+            self.spare = (0..CAPACITY).map(|_| buffer_like(solution)).collect();
         }
-        if self.entries.len() == CAPACITY {
-            self.entries.pop_front();
-        }
-        self.entries.push_back((key, solution.clone()));
+        let replaced = match self.nearest(&key, SAME) {
+            Some(i) => self.entries.remove(i),
+            None if self.entries.len() >= CAPACITY => self.entries.pop_front(),
+            None => None,
+        };
+        let mut slot = replaced
+            .map(|(_, s)| s)
+            .or_else(|| self.spare.pop())
+            .unwrap_or_default();
+        slot.clone_from(solution);
+        self.entries.push_back((key, slot));
+    }
+
+    /// Templates kept, and buffers allocated for them.
+    #[cfg(test)]
+    fn counts(&self) -> (usize, usize) {
+        (self.entries.len(), self.entries.len() + self.spare.len())
     }
 
     /// The entry closest to `key` within `within` tolerances.
@@ -244,6 +276,40 @@ mod tests {
         let mut moving = state([0.0, 0.0, 0.0], 0.0);
         moving[ix::V] = 0.1;
         assert!(Key::new(false, &moving, [1.5, 0.5, 0.3]).is_none());
+    }
+
+    #[test]
+    fn the_buffers_are_allocated_at_the_first_insert_and_reused_after() {
+        let solution = |v: f64| Solution {
+            x: vec![v; 6],
+            lambda: vec![-v; 4],
+            z_lower: vec![v; 6],
+            z_upper: vec![v; 6],
+        };
+        let mut t = Templates::default();
+        assert_eq!(t.counts(), (0, 0));
+        // Goals 0.5 m apart along x, ahead of the robot: none replaces another.
+        let key = |i: usize| {
+            let goal = [1.0 + 0.5 * i as f64, 0.0, 0.0];
+            Key::new(false, &state([0.0, 0.0, 0.0], 0.0), goal).unwrap()
+        };
+        t.insert(key(0), &solution(0.0));
+        assert_eq!(t.counts(), (1, CAPACITY));
+        let first = t.entries[0].1.x.as_ptr();
+        for i in 1..CAPACITY + 3 {
+            t.insert(key(i), &solution(i as f64));
+        }
+        // Full, the oldest went first, and no buffer was added: the
+        // first one now holds a later template.
+        assert_eq!(t.counts(), (CAPACITY, CAPACITY));
+        assert_eq!(t.entries.front().unwrap().1.x[0], 3.0);
+        let newest = &t.entries.back().unwrap().1;
+        assert_eq!(newest.x, vec![(CAPACITY + 2) as f64; 6]);
+        assert_eq!(newest.lambda, vec![-((CAPACITY + 2) as f64); 4]);
+        assert!(t.entries.iter().any(|(_, s)| s.x.as_ptr() == first));
+        // Off frees them.
+        t.set_enabled(false);
+        assert_eq!(t.counts(), (0, 0));
     }
 
     #[test]
