@@ -250,8 +250,7 @@ pub struct Controller {
     route_goal: Option<[f64; 3]>,
     /// How the pose goal `route_goal` is planned.
     route: Route,
-    /// Usable cold starts (converged, or stopped at their iteration budget),
-    /// the start of later ones towards similar goals;
+    /// Converged cold starts, the start of later ones towards similar goals;
     /// shared by the controllers of one configuration in a worker.
     templates: Arc<Mutex<Templates>>,
     /// Online friction adaptation, when on.
@@ -898,12 +897,9 @@ impl Controller {
             out.status = report.status;
             out.cost = report.objective;
             out.plan = plan.clone();
-            // A cold start that converged, or stopped at its budget with a
-            // usable plan, and that moves the box is a template for later
-            // ones (a stuck plan would teach them to stay put).
-            if let Some(key) =
-                key.filter(|_| matches!(report.status, Status::Converged | Status::Truncated))
-            {
+            // A converged cold start that moves the box is a template for
+            // later ones (a stuck plan would teach them to stay put).
+            if let Some(key) = key.filter(|_| report.status == Status::Converged) {
                 if !self.is_stuck(&solution.x) {
                     self.templates().insert(key, &solution);
                 }

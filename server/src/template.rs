@@ -1,8 +1,7 @@
-//! Cold-start templates (issue 9): plans of earlier cold starts (converged,
-//! or stopped at their iteration budget), kept in the frame of the robot
-//! they started from, so that a later cold start towards a similar goal,
-//! seen from the robot, begins from one (moved to the robot's pose)
-//! instead of a rolled-out guess.
+//! Cold-start templates (issue 9): converged plans of earlier cold starts,
+//! kept in the frame of the robot they started from, so that a later cold
+//! start towards a similar goal, seen from the robot, begins from one
+//! (moved to the robot's pose) instead of a rolled-out guess.
 //!
 //! The OCP is invariant under a rigid motion of the plane: moving every
 //! planned robot pose by the motion that takes the template's start pose

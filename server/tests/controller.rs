@@ -89,11 +89,6 @@ fn a_cold_step_stops_at_its_budget_and_the_warm_steps_go_on_from_its_plan() {
     let warm = ctl.step(&cold.plan.states[1], GOAL).unwrap();
     assert!(!warm.restarted, "{:?}", warm.status);
     assert_eq!(warm.source, CommandSource::Plan);
-    // The truncated plan moves the box, so it is kept as a template: the
-    // same cold start again begins from it instead of from a rollout.
-    ctl.reset();
-    let again = ctl.step(&START, GOAL).unwrap();
-    assert!(again.templated && !again.restarted, "{again:?}");
 }
 
 #[test]
