@@ -415,11 +415,16 @@ impl Controller {
         Ok(())
     }
 
-    /// Forgets the previous plan, the progress along the path and the
-    /// friction estimate (the box may be another): the next step starts
-    /// cold, with the configured friction.
+    /// Forgets the previous plan, the progress along the path, the
+    /// friction estimate (the box may be another), the commands in flight
+    /// and the delay estimate (the robot may be another): the next step
+    /// starts cold, with the configured friction and delay.
     pub fn reset(&mut self) {
         self.forget_plan();
+        self.in_flight.clear();
+        if let Some(e) = &mut self.delay_estimator {
+            *e = DelayEstimator::new(self.config.mpc.delay_periods);
+        }
         if let Some(f) = &mut self.friction {
             f.reset();
             self.solver
@@ -1227,6 +1232,13 @@ mod tests {
         }
         c.set_in_flight(&sent);
         assert_eq!(c.delay_periods(), 2);
+        // A reset (the next run may be another robot) starts again from the
+        // configured delay, with no commands in flight: the bench runs
+        // every scenario on one controller, and a nominal row after a
+        // delayed one was planned for that delay.
+        c.reset();
+        assert_eq!(c.delay_periods(), 0);
+        assert!(c.in_flight.is_empty());
     }
 
     #[test]
