@@ -884,12 +884,9 @@ unsafe extern "C" fn intermediate_cb<P: Problem>(
             _ => {}
         }
         match cb.budget {
-            // The first call (iteration 0) is the starting point, never a stop.
-            Some(b)
-                if iter_count >= 1
-                    && cb.progress.iterations >= b.iterations
-                    && inf_pr <= b.max_violation =>
-            {
+            // A budget has at least 1 iteration (validated), so the first call, the starting
+            // point (iteration 0), is never a stop.
+            Some(b) if cb.progress.iterations >= b.iterations && inf_pr <= b.max_violation => {
                 cb.budget_hit = true;
                 false
             }

@@ -609,8 +609,9 @@ fn solver_is_send_and_solves_serialize() {
     }
 }
 
-/// min (x₀ − 1)² + (x₁ − 2)² s.t. c·x₀ + x₁ = b: a constraint Jacobian that depends on the
-/// parameter `c`, which a caller may change between solves, and a count of its evaluations.
+/// min (x₀ − 1)² + (x₁ − 2)² s.t. c·x₀ + x₁ = b, x free: a constraint Jacobian that depends
+/// on the parameter `c`, which a caller may change between solves, and a count of its
+/// evaluations.
 struct TiltedLine {
     c: f64,
     b: f64,
@@ -633,8 +634,8 @@ impl freepush_ipopt::Problem for TiltedLine {
         1
     }
     fn variable_bounds(&self, lower: &mut [f64], upper: &mut [f64]) {
-        lower.fill(-10.0);
-        upper.fill(10.0);
+        lower.fill(f64::NEG_INFINITY);
+        upper.fill(f64::INFINITY);
     }
     fn constraint_bounds(&self, lower: &mut [f64], upper: &mut [f64]) {
         lower[0] = self.b;
@@ -693,8 +694,10 @@ fn the_jacobian_is_evaluated_once_per_point_and_never_reused_across_solves() {
     for c in [1.0, 3.0, -2.0] {
         solver.problem_mut().c = c;
         solver.problem_mut().jacobian_evals = 0;
-        // Each solve starts where the one before ended, near the point of its last Jacobian,
-        // which belongs to another line.
+        // Each solve starts where the one before ended. With no variable bounds Ipopt does
+        // not push that point, so its first Jacobian is asked for at exactly the point of the
+        // last one of the solve before, which belongs to another line: kept across solves, it
+        // would end this one off its line.
         let report = solver.solve(Start::Primal(&start), None).unwrap();
         start.clone_from(&solver.solution().x);
         assert_eq!(report.status, Status::Converged, "c = {c}: {report:?}");
