@@ -540,6 +540,16 @@ fn session_load(config: &freepush_proto::v1::Config, now: Instant) -> SessionLoa
     )
 }
 
+/// A session's step budget, ms: its `mpc.deadline_ms`, or the default the
+/// worker's controller will use when the configuration leaves it out.
+fn session_budget_ms(config: &freepush_proto::v1::Config) -> f64 {
+    config
+        .mpc
+        .as_ref()
+        .and_then(|m| m.deadline_ms)
+        .unwrap_or(freepush_config::MpcSettings::default().deadline_ms)
+}
+
 impl Pool {
     /// Starts `n` workers and waits until each answers a ping.
     pub async fn start(
@@ -650,11 +660,7 @@ impl Pool {
         session: u64,
         config: freepush_proto::v1::Config,
     ) -> Result<Pin, WorkerError> {
-        let budget_ms = config
-            .mpc
-            .as_ref()
-            .and_then(|m| m.deadline_ms)
-            .unwrap_or(freepush_config::mpc::MAX_DEADLINE_MS);
+        let budget_ms = session_budget_ms(&config);
         let slot = {
             let _placing = lock(&self.placing);
             let now = Instant::now();
@@ -685,12 +691,7 @@ impl Pool {
     ) -> Result<Pin, WorkerError> {
         let slot = self.slots[index].clone();
         let load = session_load(&config, Instant::now());
-        let budget_ms = config
-            .mpc
-            .as_ref()
-            .and_then(|m| m.deadline_ms)
-            .unwrap_or(freepush_config::MpcSettings::default().deadline_ms);
-        lock(&slot.queue).open(session, budget_ms, load);
+        lock(&slot.queue).open(session, session_budget_ms(&config), load);
         self.pin(slot, session, config).await
     }
 
@@ -1266,6 +1267,25 @@ mod tests {
         assert_eq!(sim.q.one_shots(), 1);
         assert_eq!(sim.run(25), Some(31));
         assert_eq!(sim.run(5), Some(30));
+    }
+
+    #[test]
+    fn a_session_without_a_deadline_is_booked_at_the_controllers_default() {
+        let default = freepush_config::MpcSettings::default().deadline_ms;
+        assert_eq!(session_budget_ms(&Default::default()), default);
+        let no_deadline = freepush_proto::v1::Config {
+            mpc: Some(Default::default()),
+            ..Default::default()
+        };
+        assert_eq!(session_budget_ms(&no_deadline), default);
+        let given = freepush_proto::v1::Config {
+            mpc: Some(freepush_proto::v1::MpcSettings {
+                deadline_ms: Some(20.0),
+                ..Default::default()
+            }),
+            ..Default::default()
+        };
+        assert_eq!(session_budget_ms(&given), 20.0);
     }
 
     #[test]
