@@ -330,6 +330,8 @@ pub struct BenchReport {
     pub cold_template_ms: Option<f64>,
     pub horizon: usize,
     pub hessian: crate::HessianStrategy,
+    /// The first seed of the realistic rows' draws ([`Row::seed`]).
+    pub seed: u64,
 }
 
 /// The name of a mode as in JSON (`free`, `stable`).
@@ -454,6 +456,10 @@ fn select_scenarios(config: &Config, names: &[String]) -> Result<Vec<Scenario>, 
 pub struct Row {
     pub plant: PlantKind,
     pub realistic: bool,
+    /// The first seed of the realistic rows' draws: scenario number `i`
+    /// draws its box and noise with seed `seed + i` (0: the recorded
+    /// benchmarks').
+    pub seed: u64,
 }
 
 impl Row {
@@ -467,7 +473,8 @@ impl Row {
 
     /// The plant of scenario number `index`: the true box differs from the
     /// controller's by a draw of ±20 % mass and friction in realistic rows
-    /// (seeded by the index, so every build and run sees the same boxes).
+    /// (seeded by the row's seed and the index, so every build and run sees
+    /// the same boxes).
     fn plant(
         &self,
         config: &Config,
@@ -486,7 +493,7 @@ impl Row {
 
     fn settings(&self, index: usize) -> PlantSettings {
         if self.realistic {
-            PlantSettings::realistic(self.plant, index as u64)
+            PlantSettings::realistic(self.plant, self.seed.wrapping_add(index as u64))
         } else {
             PlantSettings::nominal(self.plant)
         }
@@ -498,8 +505,9 @@ impl Row {
     }
 }
 
-/// Rows of `bench`: every plant asked for, each nominal and realistic.
-pub fn rows(plants: &[PlantKind], realistic: Option<bool>) -> Vec<Row> {
+/// Rows of `bench`: every plant asked for, each nominal and realistic,
+/// the realistic ones drawn from `seed` on ([`Row::seed`]).
+pub fn rows(plants: &[PlantKind], realistic: Option<bool>, seed: u64) -> Vec<Row> {
     let mut out = Vec::new();
     for &plant in plants {
         for r in [false, true] {
@@ -507,6 +515,7 @@ pub fn rows(plants: &[PlantKind], realistic: Option<bool>) -> Vec<Row> {
                 out.push(Row {
                     plant,
                     realistic: r,
+                    seed,
                 });
             }
         }
@@ -597,6 +606,7 @@ pub fn bench(
         scenarios: reports,
         horizon: config.mpc.horizon,
         hessian: config.mpc.hessian,
+        seed: rows.first().map_or(0, |r| r.seed),
     };
     if json {
         return print_json(&report);
@@ -788,7 +798,7 @@ mod tests {
 
     #[test]
     fn rows_cover_each_plant_nominal_then_realistic() {
-        let r = rows(&[PlantKind::Physics, PlantKind::Model], None);
+        let r = rows(&[PlantKind::Physics, PlantKind::Model], None, 0);
         let names: Vec<_> = r.iter().map(|r| (r.plant.as_str(), r.rows())).collect();
         assert_eq!(
             names,
@@ -799,6 +809,22 @@ mod tests {
                 ("model", "realistic")
             ]
         );
-        assert_eq!(rows(&[PlantKind::Model], Some(true)).len(), 1);
+        assert_eq!(rows(&[PlantKind::Model], Some(true), 0).len(), 1);
+    }
+
+    #[test]
+    fn realistic_rows_draw_each_scenario_from_the_seed_on() {
+        let config = Config::default();
+        let realistic = |seed| rows(&[PlantKind::Model], Some(true), seed).remove(0);
+        let (a, b) = (realistic(0), realistic(100));
+        assert_eq!(a.settings(3).mismatch.seed, 3);
+        assert_eq!(b.settings(3).mismatch.seed, 103);
+        assert_eq!(b.settings(3).sensing.seed, 103);
+        // Another seed, another box; the same seed, the same box.
+        assert_ne!(a.plant_mu(&config, 3), b.plant_mu(&config, 3));
+        assert_eq!(b.plant_mu(&config, 3), realistic(100).plant_mu(&config, 3));
+        // Nominal rows draw nothing.
+        let nominal = rows(&[PlantKind::Model], Some(false), 100).remove(0);
+        assert_eq!(nominal.plant_mu(&config, 3), config.object.mu);
     }
 }

@@ -66,6 +66,11 @@ enum Command {
         /// an earlier scenario's cold start (the controller's default).
         #[arg(long)]
         no_templates: bool,
+        /// First seed of the realistic rows' draws (the box's mass and μ,
+        /// the pose noise): scenario number i uses seed + i. Other seeds
+        /// check that a result is not one draw's luck.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
         /// Also write every control step to this file, one JSON object per
         /// line (scenario, time, true box pose, state, command, solver
         /// figures).
@@ -112,6 +117,7 @@ fn run(cli: Cli) -> Result<bool, CliError> {
             goal_tolerance,
             time_limit,
             no_templates,
+            seed,
             trace,
         }) => {
             let plants = if plants.is_empty() {
@@ -119,7 +125,7 @@ fn run(cli: Cli) -> Result<bool, CliError> {
             } else {
                 plants
             };
-            let rows = cli::rows(&plants, rows.map(|r| r == "realistic"));
+            let rows = cli::rows(&plants, rows.map(|r| r == "realistic"), seed);
             // The range of a session's goal_tolerance; an hour of simulated time.
             check_range("--goal-tolerance", goal_tolerance, 0.001, 10.0)
                 .and_then(|()| check_range("--time-limit", time_limit, 0.1, 3600.0))
@@ -168,7 +174,11 @@ fn run(cli: Cli) -> Result<bool, CliError> {
             realistic,
         }) => cli::demo(
             cli::load_config(config.as_deref())?,
-            &cli::Row { plant, realistic },
+            &cli::Row {
+                plant,
+                realistic,
+                seed: 0,
+            },
             &scenario,
         ),
     }
