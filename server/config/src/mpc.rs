@@ -157,7 +157,10 @@ pub struct MpcSettings {
     /// 4, "A finish for routes"). Range [0, 100].
     pub route_finish_length: f64,
     /// Pose goals with a route: how much heavier the route's weights are
-    /// over its finish (`route_finish_length`). Default 3. Range [1, 1000].
+    /// over its finish (`route_finish_length`). Default 6: over seven seed
+    /// sets of the physics plant's realistic rows every goal arrived within
+    /// 0.03 m, where 3 left one box 7.8 cm past its goal (BENCHMARKS.md
+    /// section 4, "The finish over other draws"). Range [1, 1000].
     pub route_finish_factor: f64,
     /// Free pushing (default) or the stable-pushing baseline, which holds
     /// φ and d at their measured values and bounds the curvature as the
@@ -209,7 +212,7 @@ impl Default for MpcSettings {
             route_radius: 0.6,
             route_weight: 0.3,
             route_finish_length: 0.25,
-            route_finish_factor: 3.0,
+            route_finish_factor: 6.0,
             mode: MpcMode::default(),
             stable_contact_mu: 0.1,
             delay_periods: 0,
