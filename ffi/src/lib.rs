@@ -144,6 +144,9 @@ pub trait Problem {
     fn constraints(&mut self, x: &[f64], new_x: bool, g: &mut [f64]) -> bool;
     /// (row, col) of each Jacobian non-zero, 0-based. Called once.
     fn jacobian_structure(&self) -> Vec<(usize, usize)>;
+    /// Called at most once per point within a solve: when Ipopt asks again at a point with the
+    /// same bits, the solver answers with the values it got (a new solve always asks again, so
+    /// the Jacobian may depend on data changed between solves).
     fn jacobian_values(&mut self, x: &[f64], new_x: bool, values: &mut [f64]) -> bool;
     /// (row, col) with row >= col (lower triangle) of each Lagrangian Hessian non-zero. Called once.
     /// Not called when the options ask for the limited-memory Hessian.

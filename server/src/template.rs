@@ -112,8 +112,9 @@ pub struct Templates {
     entries: std::collections::VecDeque<(Key, Solution)>,
     /// Buffers for the templates still to come: all [`CAPACITY`] are
     /// allocated and written at the first insert, and a kept template is
-    /// copied into one, so that a server's memory does not creep up as its
-    /// templates fill over the minutes (issue 9's flat-memory bar).
+    /// copied into one, so that filling the templates over the minutes adds
+    /// no memory (a worker's remaining growth comes from elsewhere:
+    /// BENCHMARKS.md section 6).
     spare: Vec<Solution>,
     enabled: bool,
 }
