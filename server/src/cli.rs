@@ -215,6 +215,9 @@ pub struct ScenarioReport {
     /// Steps at which the observed box had come no closer to the goal for
     /// a second although short of it.
     pub stalled_steps: usize,
+    /// New routes the goal was given after the box stalled under the
+    /// terminal cost (the controller's recovery; at most two).
+    pub reroutes: usize,
     /// Solver wall time of the warm-started steps (all but the first), ms.
     pub solve_ms: Latency,
     pub iterations: Iterations,
@@ -271,6 +274,7 @@ struct TraceRecord<'a> {
     restarted: bool,
     templated: bool,
     stalled: bool,
+    rerouted: bool,
     deadline_missed: bool,
     solve_ms: f64,
     /// Observation to command, ms.
@@ -305,6 +309,7 @@ fn write_trace(
             restarted: s.output.restarted,
             templated: s.output.templated,
             stalled: s.output.stalled,
+            rerouted: s.output.rerouted,
             deadline_missed: s.output.deadline_missed,
             solve_ms: ms(s.output.solve_time),
             step_ms: ms(s.step_time),
@@ -391,6 +396,7 @@ pub fn report_of(
             .filter(|s| s.output.source != crate::CommandSource::Plan)
             .count(),
         stalled_steps: out.steps.iter().filter(|s| s.output.stalled).count(),
+        reroutes: out.steps.iter().filter(|s| s.output.rerouted).count(),
         solve_ms: Latency {
             p50: warm.quantile_ms(0.50),
             p90: warm.quantile_ms(0.90),

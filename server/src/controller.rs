@@ -26,7 +26,9 @@
 //! ([`freepush_config::path::route`]) and every step tracks it as a path,
 //! so the box arrives at the route's speed; under the terminal cost alone
 //! the plan arrives at the end of its receding horizon and the box creeps
-//! in (BENCHMARKS.md section 4).
+//! in (BENCHMARKS.md section 4). A box that stalls under the terminal cost
+//! once its route has ended beside the goal gets a new route from where it
+//! stopped, which loops round to the goal ([`MAX_REROUTES`]).
 //!
 //! With online friction adaptation ([`crate::config::AdaptationSettings`],
 //! off by default) every measured state also goes to a
@@ -100,23 +102,34 @@ const ROUTE_END: f64 = 0.01;
 /// [`STALL_STEPS`] control steps while it is farther than
 /// [`STALL_DISTANCE`] from it. This is judged on what is observed, not on
 /// the plan: the model's soft friction lets a plan expect the box to coast
-/// on when a real floor has stopped it. Reported, not acted on: the two
-/// recoveries measured on the physics plant (a restart round from fresh
-/// guesses, and moving the target beyond the goal by the observed offset)
-/// did not reach more goals (BENCHMARKS.md section 4).
+/// on when a real floor has stopped it. Reported, and acted on only under
+/// the terminal cost of a routed pose goal ([`MAX_REROUTES`]): the two
+/// other recoveries measured on the physics plant (a restart round from
+/// fresh guesses, and moving the target beyond the goal by the observed
+/// offset) did not reach more goals (BENCHMARKS.md section 4).
 const STALL_STEPS: usize = 10;
 const STALL_MOTION: f64 = 0.005;
 const STALL_DISTANCE: f64 = 0.02;
+/// How many times one pose goal is given a new route after the box
+/// stalled under the terminal cost, typically because it passed beside
+/// the goal and ran on: free pushing cannot bring a box back to a goal
+/// behind it, so the new route from where it stopped loops round to the
+/// goal and approaches it again. Bounded, so that a goal no route reaches
+/// does not loop forever.
+const MAX_REROUTES: u32 = 2;
 
 /// The observed distances to the goal over the last steps.
 #[derive(Debug, Default)]
 struct Progress {
     history: std::collections::VecDeque<f64>,
+    /// What the last [`Progress::observe`] returned.
+    stalled: bool,
 }
 
 impl Progress {
     fn reset(&mut self) {
         self.history.clear();
+        self.stalled = false;
     }
 
     /// Records the observed distance to the goal; returns whether the box
@@ -134,7 +147,8 @@ impl Progress {
             .history
             .pop_front()
             .expect("more than STALL_STEPS entries");
-        before - distance < STALL_MOTION
+        self.stalled = before - distance < STALL_MOTION;
+        self.stalled
     }
 }
 
@@ -196,6 +210,9 @@ pub struct StepOutput {
     /// Whether the observed box came no closer to the goal over the last
     /// second although it is short of it.
     pub stalled: bool,
+    /// Whether this step gave its pose goal a new route because the box had
+    /// stalled under the terminal cost ([`MAX_REROUTES`]).
+    pub rerouted: bool,
     /// Whether this step had no warm start and began from a template of an
     /// earlier cold start ([`crate::template`]) instead of a rollout.
     pub templated: bool,
@@ -250,6 +267,10 @@ pub struct Controller {
     route_goal: Option<[f64; 3]>,
     /// How the pose goal `route_goal` is planned.
     route: Route,
+    /// New routes given to `route_goal` after a stall ([`MAX_REROUTES`]).
+    reroutes: u32,
+    /// Whether this step's route was drawn after a stall.
+    rerouted_now: bool,
     /// Converged cold starts, the start of later ones towards similar goals;
     /// shared by the controllers of one configuration in a worker.
     templates: Arc<Mutex<Templates>>,
@@ -346,6 +367,8 @@ impl Controller {
             path: None,
             route_goal: None,
             route: Route::Unplanned,
+            reroutes: 0,
+            rerouted_now: false,
             templates: Arc::default(),
             friction,
             in_flight: std::collections::VecDeque::new(),
@@ -443,6 +466,7 @@ impl Controller {
         self.forget_solution();
         self.route_goal = None;
         self.route = Route::Unplanned;
+        self.reroutes = 0;
     }
 
     /// Forgets what the solver's problem instance had (warm start,
@@ -494,7 +518,9 @@ impl Controller {
     /// `[x, y, θ]` and return the command to send now.
     pub fn step(&mut self, state: &State, goal: [f64; 3]) -> Result<StepOutput, ControllerError> {
         self.observe_delay(state);
+        self.rerouted_now = false;
         let mut out = self.step_goal(state, goal)?;
+        out.rerouted = self.rerouted_now;
         self.sent(&mut out);
         Ok(out)
     }
@@ -624,40 +650,26 @@ impl Controller {
             if (g[0] - goal[0]).hypot(g[1] - goal[1]) > GOAL_CHANGE {
                 self.forget_solution();
                 self.route = Route::Unplanned;
+                self.reroutes = 0;
             }
         }
         if matches!(self.route, Route::Unplanned) {
-            let start = [object[0], object[1], state[ix::THETA]];
-            let radius = self.config.mpc.route_radius;
-            let speed = self.config.mpc.route_speed;
-            let target = [goal[0], goal[1]];
-            let bearing = freepush_model::contact::wrap_angle(
-                (goal[1] - start[1]).atan2(goal[0] - start[0]) - start[2],
-            );
-            // A goal inside the turning circle but ahead of the box gets a
-            // tighter turn, a little tighter than the arc that ends on it so
-            // that the route ends straight, or the terminal cost when that
-            // is tighter than the robot turns at the route's speed; one
-            // beside or behind it gets a route that goes straight on first
-            // (BENCHMARKS.md section 4).
-            let tight = freepush_config::path::inside_turn(start, target, radius)
-                && bearing.abs() < LEAD_IN_BEARING;
-            let radius = if tight {
-                let distance = (target[0] - start[0]).hypot(target[1] - start[1]);
-                let tight = TIGHT_TURN * distance / (2.0 * bearing.abs().sin().max(1e-9));
-                let robot_turn = speed / self.config.robot.omega_max;
-                (tight >= robot_turn).then_some(tight)
-            } else {
-                Some(radius)
-            };
-            self.route = radius
-                .and_then(|r| freepush_config::path::route(start, target, r))
-                .and_then(|points| BoxPath::new(points, None, speed, PathFinish::Stop).ok())
-                .map_or(Route::Terminal, |path| Route::Following {
-                    path: Arc::new(path),
-                    tracker: PathTracker::new(),
-                    tight,
-                });
+            self.route = self.plan_route(state, goal);
+        } else if matches!(self.route, Route::Terminal)
+            && self.progress.stalled
+            && self.reroutes < MAX_REROUTES
+        {
+            // The box stalled under the terminal cost (it passed beside the
+            // goal and ran on, or the terminal cost parks it): a new route
+            // from where it is loops round to the goal. The count holds
+            // also when none is drawn, so the check is not made every step.
+            self.reroutes += 1;
+            let route = self.plan_route(state, goal);
+            if matches!(route, Route::Following { .. }) {
+                self.rerouted_now = true;
+                self.forget_solution();
+                self.route = route;
+            }
         }
         let Route::Following {
             path: route,
@@ -680,6 +692,44 @@ impl Controller {
         let weight = self.config.mpc.route_weight;
         self.track(state, &route, status, weight, Some(goal))
             .map(Some)
+    }
+
+    /// How a pose goal is planned from `state`: a route from where the box
+    /// is along the robot's heading (the direction it pushes), or the
+    /// terminal cost.
+    fn plan_route(&self, state: &State, goal: [f64; 3]) -> Route {
+        let object = self.solver.problem().model().object_pose(state);
+        let start = [object[0], object[1], state[ix::THETA]];
+        let radius = self.config.mpc.route_radius;
+        let speed = self.config.mpc.route_speed;
+        let target = [goal[0], goal[1]];
+        let bearing = freepush_model::contact::wrap_angle(
+            (goal[1] - start[1]).atan2(goal[0] - start[0]) - start[2],
+        );
+        // A goal inside the turning circle but ahead of the box gets a
+        // tighter turn, a little tighter than the arc that ends on it so
+        // that the route ends straight, or the terminal cost when that is
+        // tighter than the robot turns at the route's speed; one beside or
+        // behind it gets a route that goes straight on first (BENCHMARKS.md
+        // section 4).
+        let tight = freepush_config::path::inside_turn(start, target, radius)
+            && bearing.abs() < LEAD_IN_BEARING;
+        let radius = if tight {
+            let distance = (target[0] - start[0]).hypot(target[1] - start[1]);
+            let tight = TIGHT_TURN * distance / (2.0 * bearing.abs().sin().max(1e-9));
+            let robot_turn = speed / self.config.robot.omega_max;
+            (tight >= robot_turn).then_some(tight)
+        } else {
+            Some(radius)
+        };
+        radius
+            .and_then(|r| freepush_config::path::route(start, target, r))
+            .and_then(|points| BoxPath::new(points, None, speed, PathFinish::Stop).ok())
+            .map_or(Route::Terminal, |path| Route::Following {
+                path: Arc::new(path),
+                tracker: PathTracker::new(),
+                tight,
+            })
     }
 
     /// The tracking step of a path or a route, the box at `status` on it,
@@ -880,6 +930,7 @@ impl Controller {
             solves: attempts.solves,
             restarted: restart,
             stalled,
+            rerouted: false,
             templated,
             solve_time,
             // A miss is a step whose command could not come from a fresh plan
@@ -936,6 +987,7 @@ impl Controller {
             solves: 0,
             restarted: false,
             stalled: false,
+            rerouted: false,
             templated: false,
             solve_time: Duration::ZERO,
             deadline_missed: true,

@@ -172,3 +172,59 @@ fn routes_deliver_sooner_than_the_terminal_cost_on_the_physics_plant() {
         );
     }
 }
+
+/// A box that runs on past its goal, which free pushing cannot bring it
+/// back to, is given a new route from where it stopped, which loops round
+/// to the goal (`rerouted` in the step). At `route_speed` 0.25 the box of
+/// `left30_1.5m` passes 6 cm beside its goal on the nominal physics plant
+/// and, before the new route existed, stayed there while the robot turned
+/// on the spot (BENCHMARKS.md section 4, "A new route after the box ran
+/// on").
+#[test]
+fn a_box_that_ran_past_its_goal_is_brought_back_along_a_new_route() {
+    let mut config = config();
+    config.mpc.route_speed = 0.25;
+    let model = config.model();
+    let scenario = Scenario::reference(&model)
+        .into_iter()
+        .find(|s| s.name == "left30_1.5m")
+        .expect("a reference scenario");
+    let mut plant = freepush_plant::PlantSettings::nominal(freepush_plant::PlantKind::Physics)
+        .build(
+            &config.robot,
+            &config.object,
+            &scenario.start,
+            config.mpc.dt,
+        )
+        .expect("physics plant");
+    let mut controller = Controller::new(config.clone()).expect("controller");
+    let limits = RunLimits {
+        tolerance: 0.03,
+        time_limit: 60.0,
+    };
+    let out = run(
+        &mut controller,
+        plant.as_mut(),
+        &scenario,
+        limits,
+        |_, _| {},
+    )
+    .unwrap();
+    let rerouted: Vec<f64> = out
+        .steps
+        .iter()
+        .filter(|s| s.output.rerouted)
+        .map(|s| s.time)
+        .collect();
+    eprintln!(
+        "reached={} error={:.3} m t={:.1} s rerouted at {rerouted:?}",
+        out.reached, out.final_error, out.sim_time
+    );
+    assert!(!rerouted.is_empty(), "the box arrived without a new route");
+    assert!(rerouted.len() <= 2, "at most two new routes: {rerouted:?}");
+    assert!(
+        out.reached,
+        "not brought back: {:.3} m from the goal",
+        out.final_error
+    );
+}

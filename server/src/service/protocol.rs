@@ -206,6 +206,9 @@ pub struct StepResult {
     /// The actuation delay the plan was made for, periods.
     #[prost(uint32, tag = "16")]
     pub delay_periods: u32,
+    /// The pose goal got a new route after a stall.
+    #[prost(bool, tag = "17")]
+    pub rerouted: bool,
 }
 
 #[derive(Clone, Copy, PartialEq, Eq, Debug, prost::Enumeration)]

@@ -602,6 +602,7 @@ async fn answer(
     reply.deadline_missed = r.deadline_missed;
     reply.push_force = r.push_force;
     reply.stalled = r.stalled;
+    reply.rerouted = r.rerouted;
     reply.friction_mu_estimate = r.friction_mu_estimate;
     reply.delay_periods = r.delay_periods;
     reply.adjusted_fields = r.adjustments.into_iter().map(|a| a.field).collect();

@@ -101,6 +101,7 @@ fn step_result(out: &StepOutput, include_plan: bool) -> wire::StepResult {
         plan: include_plan.then(|| convert::trajectory(&out.plan)),
         handle_time_ns: 0,
         stalled: out.stalled,
+        rerouted: out.rerouted,
         friction_mu_estimate: out.friction_mu.unwrap_or(0.0),
         delay_periods: out.delay_periods as u32,
     }
