@@ -109,6 +109,8 @@ impl MpcBuilder {
         substeps: u32,
         /// Stage weight on the object's squared distance to the goal
         stage_position_weight: f64,
+        /// Stage weight on φ², the object's yaw on the robot
+        contact_angle_weight: f64,
         /// Bound on |φ|, degrees
         phi_max_deg: f64,
         /// Margin from the face's ends, m

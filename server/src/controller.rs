@@ -89,11 +89,26 @@ const LEAD_IN_BEARING: f64 = 75.0 * std::f64::consts::PI / 180.0;
 /// 4). On the model plant's soft friction 0.7, 0.8 and 0.9 all swung wide,
 /// hence [`TIGHT_ROUTE_OFF`].
 const TIGHT_TURN: f64 = 0.8;
+/// A tight turn is followed at most at this fraction of the speed at
+/// which the robot's turn-rate bound just follows it, and planned with the
+/// terminal cost instead when that is below `TIGHT_MIN_SPEED` of the
+/// route's speed. `left60_1.0m`'s turn (0.46 m, just followed at 0.23 m/s)
+/// thus runs at the default 0.2 m/s, at which it arrives; at a
+/// `route_speed` of 0.25 it arrived slowed to 0.2 (ratio 3.45) where
+/// unslowed it ran past its goal (BENCHMARKS.md section 4).
+const TIGHT_SPEED: f64 = 0.87;
+const TIGHT_MIN_SPEED: f64 = 0.75;
 /// Lateral error, m, at which a box has swung wide of a tight turn and the
 /// terminal cost takes over: on the model plant's soft friction the box
 /// slides outwards in the turn and would pass 0.1 m beside the goal; on the
 /// physics plant it stays closer (0.06 was crossed there too).
 const TIGHT_ROUTE_OFF: f64 = 0.09;
+/// A path is straight at an arc length where its direction changes by
+/// less than `STRAIGHT_TURN` (rad) between `STRAIGHT_SPAN` (m) before and
+/// after it; there tracking weighs the contact angle
+/// (`mpc.contact_angle_weight`).
+const STRAIGHT_SPAN: f64 = 0.1;
+const STRAIGHT_TURN: f64 = 0.05;
 /// Arc length left on a route, m, below which the box has come to its end.
 const ROUTE_END: f64 = 0.01;
 
@@ -708,19 +723,22 @@ impl Controller {
         );
         // A goal inside the turning circle but ahead of the box gets a
         // tighter turn, a little tighter than the arc that ends on it so
-        // that the route ends straight, or the terminal cost when that is
-        // tighter than the robot turns at the route's speed; one beside or
+        // that the route ends straight, followed slower where the robot
+        // could not turn it at the route's speed; one beside or
         // behind it gets a route that goes straight on first (BENCHMARKS.md
         // section 4).
         let tight = freepush_config::path::inside_turn(start, target, radius)
             && bearing.abs() < LEAD_IN_BEARING;
-        let radius = if tight {
+        let (radius, speed) = if tight {
             let distance = (target[0] - start[0]).hypot(target[1] - start[1]);
             let tight = TIGHT_TURN * distance / (2.0 * bearing.abs().sin().max(1e-9));
-            let robot_turn = speed / self.config.robot.omega_max;
-            (tight >= robot_turn).then_some(tight)
+            // Slower on a turn the robot could not follow at the route's
+            // speed; the terminal cost if that is much slower.
+            let turnable = TIGHT_SPEED * tight * self.config.robot.omega_max;
+            let slowed = speed.min(turnable);
+            ((slowed >= TIGHT_MIN_SPEED * speed).then_some(tight), slowed)
         } else {
-            Some(radius)
+            (Some(radius), speed)
         };
         radius
             .and_then(|r| freepush_config::path::route(start, target, r))
@@ -749,6 +767,7 @@ impl Controller {
         let end = path.end_goal();
         let length = path.length();
         // The reference at arc length s: on the path, or past its end.
+        let contact_weight = self.config.mpc.contact_angle_weight;
         let reference = |s: f64| -> Reference {
             if s <= length {
                 Reference {
@@ -756,6 +775,11 @@ impl Controller {
                     heading: path.heading_at(s),
                     lateral_weight: weight,
                     lag_weight,
+                    contact_weight: if straight_at(path, s) {
+                        contact_weight
+                    } else {
+                        0.0
+                    },
                 }
             } else if run_through {
                 let (sin, cos) = end[2].sin_cos();
@@ -764,6 +788,7 @@ impl Controller {
                     heading: end[2],
                     lateral_weight: weight,
                     lag_weight,
+                    contact_weight,
                 }
             } else {
                 Reference {
@@ -771,6 +796,7 @@ impl Controller {
                     heading: end[2],
                     lateral_weight: 0.0,
                     lag_weight: 0.0,
+                    contact_weight,
                 }
             }
         };
@@ -1102,6 +1128,15 @@ impl Controller {
     }
 }
 
+/// Whether `path` is straight at arc length `s`: its direction changes by
+/// less than [`STRAIGHT_TURN`] between [`STRAIGHT_SPAN`] before and after.
+fn straight_at(path: &BoxPath, s: f64) -> bool {
+    let turn = freepush_model::contact::wrap_angle(
+        path.heading_at(s + STRAIGHT_SPAN) - path.heading_at(s - STRAIGHT_SPAN),
+    );
+    turn.abs() < STRAIGHT_TURN
+}
+
 /// The templates, locked. They are only a start: a panic that left them
 /// half-updated leaves nothing that a solve would not repair.
 fn lock(templates: &Mutex<Templates>) -> MutexGuard<'_, Templates> {
@@ -1205,6 +1240,7 @@ fn shift_solution(problem: &PushProblem, prev: &Solution, out: &mut Solution, st
 #[cfg(test)]
 mod tests {
     use super::*;
+    use std::f64::consts::FRAC_PI_4;
 
     #[test]
     fn steps_report_the_friction_they_planned_with_only_when_adapting() {
@@ -1291,6 +1327,62 @@ mod tests {
         c.reset();
         assert_eq!(c.delay_periods(), 0);
         assert!(c.in_flight.is_empty());
+    }
+
+    #[test]
+    fn a_route_is_straight_on_its_line_and_not_on_its_arc() {
+        // A route to a goal 45° to the left, 1.5 m away: an arc of 0.6 m
+        // radius (about 0.57 m long), then a line of about 0.99 m.
+        let start = [0.0, 0.0, 0.0];
+        let goal = [1.5 * FRAC_PI_4.cos(), 1.5 * FRAC_PI_4.sin()];
+        let points = freepush_config::path::route(start, goal, 0.6).unwrap();
+        let path = BoxPath::new(points, None, 0.2, PathFinish::Stop).unwrap();
+        let arc = 0.6 * (path.heading_at(path.length()) - start[2]);
+        assert!((0.5..0.65).contains(&arc), "{arc}");
+        for s in [0.1, 0.3, arc - 0.15] {
+            assert!(!straight_at(&path, s), "on the arc at {s}");
+        }
+        for s in [
+            arc + 0.15,
+            arc + 0.5,
+            path.length() - 0.05,
+            path.length() + 1.0,
+        ] {
+            assert!(straight_at(&path, s), "on the line at {s}");
+        }
+    }
+
+    #[test]
+    fn the_contact_weight_is_set_where_a_route_is_straight_and_only_there() {
+        let mut config = Config::default();
+        config.mpc.contact_angle_weight = 0.5;
+        let state: State = [0.0; NX];
+        let box_at = config.model().object_pose(&state);
+        let weights = |c: &mut Controller| -> Vec<f64> {
+            assert!(c.solver.problem().is_tracking());
+            let refs = c.solver.problem_mut().references_mut();
+            refs.iter().map(|r| r.contact_weight).collect()
+        };
+        // Straight ahead: the route is a line, weighed all along.
+        let mut c = Controller::new(config.clone()).unwrap();
+        c.step(&state, [box_at[0] + 1.5, box_at[1], 0.0]).unwrap();
+        assert!(weights(&mut c).iter().all(|&w| w == 0.5));
+        // 45° to the left: the horizon begins on the route's arc, free,
+        // and ends on its line, weighed.
+        let goal = [
+            box_at[0] + 1.5 * FRAC_PI_4.cos(),
+            box_at[1] + 1.5 * FRAC_PI_4.sin(),
+            0.0,
+        ];
+        let mut c = Controller::new(config).unwrap();
+        c.step(&state, goal).unwrap();
+        let w = weights(&mut c);
+        assert_eq!(w[0], 0.0, "{w:?}");
+        assert_eq!(w[w.len() - 1], 0.5, "{w:?}");
+        // Off by default.
+        let mut c = Controller::new(Config::default()).unwrap();
+        c.step(&state, goal).unwrap();
+        assert!(weights(&mut c).iter().all(|&w| w == 0.0));
     }
 
     #[test]

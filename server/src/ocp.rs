@@ -12,8 +12,9 @@
 //! stage cost on the object position at every interval, set before each
 //! solve ([`Reference`]): the error to the reference point split along
 //! the path's direction there, `w_nᵏ e_n² + w_tᵏ e_t²` (lateral and lag
-//! error, as in contouring control); its terminal cost is the
-//! pose goal's, on the goal set for it. The pose-goal problem is unchanged
+//! error, as in contouring control), and `w_φᵏ (φᵏ)²`, which damps the
+//! box's swing on the robot (the controller weighs it where the path is
+//! straight); its terminal cost is the pose goal's, on the goal set for it. The pose-goal problem is unchanged
 //! by it (its own structure, its own cost).
 //!
 //! A *stable* problem (`mpc.mode = "stable"`, the stable-pushing baseline
@@ -50,6 +51,9 @@ pub struct Reference {
     pub heading: f64,
     pub lateral_weight: f64,
     pub lag_weight: f64,
+    /// Weight of φ², the box's yaw on the robot, at this state: damps the
+    /// box's swing where the path is straight (`mpc.contact_angle_weight`).
+    pub contact_weight: f64,
 }
 
 /// The curvature band `[κ_lo, κ_hi]` (1/m) of a sticking push with the
@@ -82,6 +86,12 @@ pub struct Reference {
 pub fn curvature_band(s: f64, d: f64, mu: f64) -> (f64, f64) {
     (-mu / (s + mu * d), mu / (s - mu * d))
 }
+
+/// Where φ is among an interval's reduced inputs (the Hessian blocks of
+/// the dynamics) and among the pose cost's inputs ([`POSE_INPUTS`]).
+const PHI_Z: usize = ix::PHI - 2;
+const PHI_POSE: usize = 3;
+const _: () = assert!(POSE_INPUTS[PHI_POSE] == ix::PHI);
 
 /// Numbers per interval in the decision vector.
 pub const BLOCK: usize = NU + NX;
@@ -440,6 +450,16 @@ impl PushProblem {
         })
     }
 
+    /// The weight of φ² at xᵏ (k ≥ 1): the reference's on a tracking
+    /// problem; none on the pose-goal one.
+    fn phi_weight(&self, k: usize) -> f64 {
+        if self.tracking {
+            self.refs[k - 1].contact_weight
+        } else {
+            0.0
+        }
+    }
+
     fn has_pose_cost(&self, k: usize) -> bool {
         k == self.horizon || self.stage_weight > 0.0 || self.tracking
     }
@@ -577,6 +597,8 @@ impl Problem for PushProblem {
         for k in 0..self.horizon {
             let u = self.control(w, k);
             f += self.r[0] * u[0] * u[0] + self.r[1] * u[1] * u[1];
+            let phi = w[x_index(k + 1) + ix::PHI];
+            f += self.phi_weight(k + 1) * phi * phi;
             if self.has_pose_cost(k + 1) {
                 let pose = self.model.object_pose(&self.state(w, k + 1));
                 f += self.pose_cost(pose, k + 1);
@@ -591,6 +613,8 @@ impl Problem for PushProblem {
             let u = u_index(k);
             grad[u] = 2.0 * self.r[0] * w[u];
             grad[u + 1] = 2.0 * self.r[1] * w[u + 1];
+            let phi = x_index(k + 1) + ix::PHI;
+            grad[phi] += 2.0 * self.phi_weight(k + 1) * w[phi];
             if self.has_pose_cost(k + 1) {
                 let x = self.state(w, k + 1);
                 let g = pose_function_gradient(&self.model, &x, |p| self.pose_cost(p, k + 1));
@@ -716,6 +740,11 @@ impl Problem for PushProblem {
             }
             h[7][7] += obj_factor * 2.0 * self.r[0];
             h[8][8] += obj_factor * 2.0 * self.r[1];
+            // φ of xᵏ (k ≥ 1; x⁰ is fixed) sits in this interval's block;
+            // that of xᴺ in the terminal pose cost's, below.
+            if k >= 1 {
+                h[PHI_Z][PHI_Z] += obj_factor * 2.0 * self.phi_weight(k);
+            }
             let table = &self.hess_z[k];
             for a in 0..NZ {
                 for b in 0..=a {
@@ -737,6 +766,7 @@ impl Problem for PushProblem {
                 }
             }
         }
+        values[self.hess_pose[n - 1][PHI_POSE][PHI_POSE]] += obj_factor * 2.0 * self.phi_weight(n);
         values.iter().all(|v| v.is_finite())
     }
 }
@@ -776,6 +806,7 @@ mod tests {
                     heading: 0.4 * k,
                     lateral_weight: [0.7, 1.3, 0.0, 2.0][i],
                     lag_weight: 0.3 * k,
+                    contact_weight: 0.2 * k,
                 };
             }
         }

@@ -169,6 +169,11 @@ pub fn config_from_proto(
             "mpc.stage_position_weight",
             m.stage_position_weight,
         )?;
+        set(
+            &mut mpc.contact_angle_weight,
+            "mpc.contact_angle_weight",
+            m.contact_angle_weight,
+        )?;
         set(&mut mpc.phi_max_deg, "mpc.phi_max_deg", m.phi_max_deg)?;
         set(&mut mpc.d_margin, "mpc.d_margin", m.d_margin)?;
         set(&mut mpc.deadline_ms, "mpc.deadline_ms", m.deadline_ms)?;
@@ -310,6 +315,7 @@ pub fn config_to_proto(c: &Config) -> pb::Config {
             q: m.q.to_vec(),
             r: m.r.to_vec(),
             stage_position_weight: Some(m.stage_position_weight),
+            contact_angle_weight: Some(m.contact_angle_weight),
             phi_max_deg: Some(m.phi_max_deg),
             d_margin: Some(m.d_margin),
             min_push_force: m.min_push_force,
@@ -832,6 +838,7 @@ mod tests {
                 q: vec![2.0, 3.0, 0.5],
                 r: vec![0.1, 0.2],
                 stage_position_weight: Some(0.5),
+                contact_angle_weight: Some(0.02),
                 phi_max_deg: Some(45.0),
                 d_margin: Some(0.03),
                 min_push_force: Some(0.1),
@@ -906,12 +913,13 @@ mod tests {
         assert_eq!(
             [
                 m.stage_position_weight,
+                m.contact_angle_weight,
                 m.phi_max_deg,
                 m.d_margin,
                 m.deadline_ms,
                 m.tol
             ],
-            [0.5, 45.0, 0.03, 40.0, 1e-5]
+            [0.5, 0.02, 45.0, 0.03, 40.0, 1e-5]
         );
         assert_eq!(m.min_push_force, Some(0.1));
         assert_eq!(m.max_iter, 50);
@@ -1214,6 +1222,13 @@ mod tests {
                     ..Default::default()
                 })),
                 "config.mpc.stage_position_weight",
+            ),
+            (
+                session(mpc(pb::MpcSettings {
+                    contact_angle_weight: Some(-0.01),
+                    ..Default::default()
+                })),
+                "config.mpc.contact_angle_weight",
             ),
             (
                 session(mpc(pb::MpcSettings {

@@ -65,6 +65,20 @@ pub struct MpcSettings {
     /// model plant 0.001 arrives faster (median time ratio 1.7 against
     /// 2.5). Range [0, 10⁶].
     pub stage_position_weight: f64,
+    /// Weight of φ², the object's yaw on the robot (rad²), at the states
+    /// of the horizon whose reference lies on a straight part of a route or
+    /// a path (a stage cost; the terminal-cost problem has none, and turns
+    /// are left free, since φ is what turns the box). On a Coulomb floor
+    /// the box swings across its line as φ swings; the weight damps that
+    /// swing, so boxes arrive sooner (BENCHMARKS.md section 4, "A stage
+    /// cost on the contact angle"). Default 0, the paper's cost: over seven
+    /// draws of the realistic physics rows 0.03 cut the median time ratio
+    /// from 2.70–2.72 to 2.44–2.48 on six and the warm steps' p50 by about
+    /// a fifth, but on the seventh a box passed 3 cm beside its goal and
+    /// was lost despite a new route, and on the model plant's nominal
+    /// rows the offset start took twice as long (a new route); 0.02 lost
+    /// one goal and needed new routes on three draws. Range [0, 10⁶].
+    pub contact_angle_weight: f64,
     /// Bound on |φ|, the object's yaw relative to the robot, degrees.
     /// Default 60. Range [1, 89].
     pub phi_max_deg: f64,
@@ -196,6 +210,7 @@ impl Default for MpcSettings {
             q: [1.0, 1.0, 0.0],
             r: [1e-3, 1e-3],
             stage_position_weight: 0.0,
+            contact_angle_weight: 0.0,
             phi_max_deg: 60.0,
             d_margin: 0.02,
             min_push_force: None,
@@ -253,6 +268,12 @@ impl MpcSettings {
         check_range(
             "mpc.stage_position_weight",
             self.stage_position_weight,
+            0.0,
+            1e6,
+        )?;
+        check_range(
+            "mpc.contact_angle_weight",
+            self.contact_angle_weight,
             0.0,
             1e6,
         )?;

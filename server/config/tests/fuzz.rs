@@ -158,7 +158,7 @@ fn mpc() -> impl Strategy<Value = pb::MpcSettings> {
             count(),
             proptest::option::of(any::<bool>()),
         ),
-        (count(), count(), field()),
+        (count(), count(), field(), field()),
     )
         .prop_map(
             |(
@@ -175,7 +175,7 @@ fn mpc() -> impl Strategy<Value = pb::MpcSettings> {
                 (phi_max_deg, d_margin, min_push_force, deadline_ms, max_iter, hessian, tol),
                 (route_speed, route_radius, route_weight, mode, stable_contact_mu),
                 (route_finish_length, route_finish_factor, delay_periods, estimate_delay),
-                (warm_iterations, cold_iterations, truncate_violation),
+                (warm_iterations, cold_iterations, truncate_violation, contact_angle_weight),
             )| pb::MpcSettings {
                 horizon,
                 dt,
@@ -183,6 +183,7 @@ fn mpc() -> impl Strategy<Value = pb::MpcSettings> {
                 q,
                 r,
                 stage_position_weight,
+                contact_angle_weight,
                 phi_max_deg,
                 d_margin,
                 min_push_force,
