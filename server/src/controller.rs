@@ -1379,8 +1379,10 @@ mod tests {
         let w = weights(&mut c);
         assert_eq!(w[0], 0.0, "{w:?}");
         assert_eq!(w[w.len() - 1], 0.5, "{w:?}");
-        // Off by default.
-        let mut c = Controller::new(Config::default()).unwrap();
+        // 0, the paper's cost: none anywhere.
+        let mut off = Config::default();
+        off.mpc.contact_angle_weight = 0.0;
+        let mut c = Controller::new(off).unwrap();
         c.step(&state, goal).unwrap();
         assert!(weights(&mut c).iter().all(|&w| w == 0.0));
     }

@@ -184,6 +184,8 @@ fn routes_deliver_sooner_than_the_terminal_cost_on_the_physics_plant() {
 fn a_box_that_ran_past_its_goal_is_brought_back_along_a_new_route() {
     let mut config = config();
     config.mpc.route_speed = 0.25;
+    // Undamped, the box swings wide enough to pass beside its goal.
+    config.mpc.contact_angle_weight = 0.0;
     let model = config.model();
     let scenario = Scenario::reference(&model)
         .into_iter()

@@ -67,17 +67,18 @@ pub struct MpcSettings {
     pub stage_position_weight: f64,
     /// Weight of φ², the object's yaw on the robot (rad²), at the states
     /// of the horizon whose reference lies on a straight part of a route or
-    /// a path (a stage cost; the terminal-cost problem has none, and turns
-    /// are left free, since φ is what turns the box). On a Coulomb floor
-    /// the box swings across its line as φ swings; the weight damps that
-    /// swing, so boxes arrive sooner (BENCHMARKS.md section 4, "A stage
-    /// cost on the contact angle"). Default 0, the paper's cost: over seven
-    /// draws of the realistic physics rows 0.03 cut the median time ratio
-    /// from 2.70–2.72 to 2.44–2.48 on six and the warm steps' p50 by about
-    /// a fifth, but on the seventh a box passed 3 cm beside its goal and
-    /// was lost despite a new route, and on the model plant's nominal
-    /// rows the offset start took twice as long (a new route); 0.02 lost
-    /// one goal and needed new routes on three draws. Range [0, 10⁶].
+    /// a path (a stage cost beyond the paper's; the terminal-cost problem
+    /// has none, and turns are left free, since φ is what turns the box).
+    /// On a Coulomb floor the box swings across its line as φ swings, and
+    /// where that swing stands when the box comes to its goal decides
+    /// whether it arrives within 0.03 m or passes beside it. Default 0.03,
+    /// chosen on the physics plant over goals at 1.1–2.5 m and 0°–±60°
+    /// (BENCHMARKS.md section 4, "A stage cost on the contact angle"):
+    /// within 0.03 m it reached 120 of 126 goals against 98 with 0, and
+    /// within the session's default 0.05 m all 84 it was run on in both,
+    /// with the median time ratio 2.58 → 2.27 (realistic rows). It costs
+    /// new routes on a few model-plant goals (the offset start, 1.25 m at
+    /// ±45°). Range [0, 10⁶].
     pub contact_angle_weight: f64,
     /// Bound on |φ|, the object's yaw relative to the robot, degrees.
     /// Default 60. Range [1, 89].
@@ -210,7 +211,7 @@ impl Default for MpcSettings {
             q: [1.0, 1.0, 0.0],
             r: [1e-3, 1e-3],
             stage_position_weight: 0.0,
-            contact_angle_weight: 0.0,
+            contact_angle_weight: 0.03,
             phi_max_deg: 60.0,
             d_margin: 0.02,
             min_push_force: None,
