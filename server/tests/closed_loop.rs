@@ -71,20 +71,25 @@ fn reference_scenarios_reach_their_goals_with_the_other_hessian() {
     run_all(config.clone(), config.object, 5);
 }
 
-/// Runs `scenario` against the nominal physics plant.
-fn run_on_physics(
-    controller: &mut Controller,
-    config: &Config,
-    scenario: &Scenario,
-) -> freepush_server::sim::RunOutcome {
-    let mut plant = freepush_plant::PlantSettings::nominal(freepush_plant::PlantKind::Physics)
+/// The nominal physics plant at `scenario`'s start.
+fn physics_plant(config: &Config, scenario: &Scenario) -> Box<dyn freepush_plant::Plant> {
+    freepush_plant::PlantSettings::nominal(freepush_plant::PlantKind::Physics)
         .build(
             &config.robot,
             &config.object,
             &scenario.start,
             config.mpc.dt,
         )
-        .expect("physics plant");
+        .expect("physics plant")
+}
+
+/// Runs `scenario` against the nominal physics plant.
+fn run_on_physics(
+    controller: &mut Controller,
+    config: &Config,
+    scenario: &Scenario,
+) -> freepush_server::sim::RunOutcome {
+    let mut plant = physics_plant(config, scenario);
     run(
         controller,
         plant.as_mut(),
@@ -191,14 +196,7 @@ fn a_box_that_ran_past_its_goal_is_brought_back_along_a_new_route() {
         .into_iter()
         .find(|s| s.name == "left30_1.5m")
         .expect("a reference scenario");
-    let mut plant = freepush_plant::PlantSettings::nominal(freepush_plant::PlantKind::Physics)
-        .build(
-            &config.robot,
-            &config.object,
-            &scenario.start,
-            config.mpc.dt,
-        )
-        .expect("physics plant");
+    let mut plant = physics_plant(&config, &scenario);
     let mut controller = Controller::new(config.clone()).expect("controller");
     let limits = RunLimits {
         tolerance: 0.03,
