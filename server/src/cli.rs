@@ -442,6 +442,8 @@ fn select_scenarios(config: &Config, names: &[String]) -> Result<Vec<Scenario>, 
     if names.is_empty() {
         return Ok(all);
     }
+    // Goals between the reference distances only when named.
+    all.extend(Scenario::between(&model));
     names
         .iter()
         .map(|n| {
@@ -771,6 +773,27 @@ mod tests {
         let e = parse_json::<PlanInput>(r#"{"state": [0,0], "goal": [1,0,0]}"#).unwrap_err();
         assert!(e.to_string().starts_with("state"), "{e}");
         assert_eq!(e.exit_code(), 2);
+    }
+
+    #[test]
+    fn goals_between_the_reference_distances_run_only_when_named() {
+        let config = Config::default();
+        let all = select_scenarios(&config, &[]).unwrap();
+        assert_eq!(all.len(), 18);
+        assert!(all
+            .iter()
+            .all(|s| !s.name.ends_with("_1.75m") && !s.name.ends_with("_2.25m")));
+        let named = select_scenarios(
+            &config,
+            &["right45_2.25m".to_string(), "straight_1.75m".to_string()],
+        )
+        .unwrap();
+        let model = config.model();
+        assert!((named[0].distance(&model) - 2.25).abs() < 1e-9);
+        assert!((named[1].distance(&model) - 1.75).abs() < 1e-9);
+        // To the right: the goal lies at negative y from the box.
+        let start = model.object_pose(&named[0].start);
+        assert!(named[0].goal[1] < start[1] - 1.0, "{:?}", named[0].goal);
     }
 
     #[test]

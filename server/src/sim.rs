@@ -104,6 +104,31 @@ impl Scenario {
         ]
     }
 
+    /// Goals between the reference distances, run only when named (`bench
+    /// --scenario left45_1.75m`): 1.75 m and 2.25 m, straight ahead and at
+    /// ±30°, ±45° and ±60°. The box's lateral swing stands elsewhere when it
+    /// comes to them than at 1.5 m and 2.0 m, so a setting chosen on the
+    /// reference goals alone can pass them by luck (BENCHMARKS.md section
+    /// 4, "A stage cost on the contact angle").
+    pub fn between(model: &Model) -> Vec<Scenario> {
+        let mut all = Vec::new();
+        for distance in [1.75, 2.25] {
+            all.push(Self::relative(
+                &format!("straight_{distance:.2}m"),
+                model,
+                0.0,
+                distance,
+                0.0,
+            ));
+            for bearing in [30.0, -30.0, 45.0, -45.0, 60.0, -60.0] {
+                let side = if bearing > 0.0 { "left" } else { "right" };
+                let name = format!("{side}{}_{distance:.2}m", f64::abs(bearing));
+                all.push(Self::relative(&name, model, 0.0, distance, bearing));
+            }
+        }
+        all
+    }
+
     /// The reference scenarios: the five of issue 2 and bearings ±45° and
     /// ±60° at 1.5 m and 2.0 m (paper's test box and robot).
     pub fn reference(model: &Model) -> Vec<Scenario> {
