@@ -14,8 +14,9 @@
 //! the path's direction there, `w_nᵏ e_n² + w_tᵏ e_t²` (lateral and lag
 //! error, as in contouring control), and `w_φᵏ (φᵏ)²`, which damps the
 //! box's swing on the robot (the controller weighs it where the path is
-//! straight); its terminal cost is the pose goal's, on the goal set for it. The pose-goal problem is unchanged
-//! by it (its own structure, its own cost).
+//! straight); its terminal cost is the pose goal's, on the goal set for
+//! it. The pose-goal problem is unchanged by it (its own structure, its
+//! own cost).
 //!
 //! A *stable* problem (`mpc.mode = "stable"`, the stable-pushing baseline
 //! of MODEL.md section 7) has the same variables, cost and structure, but
