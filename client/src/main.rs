@@ -109,6 +109,11 @@ enum Command {
         /// in mass and friction (the bench's realistic rows).
         #[arg(long)]
         realistic: bool,
+        /// Seed of the realistic box's draw and pose noise (with
+        /// `--realistic`): other seeds check that an outcome is not one
+        /// draw's luck.
+        #[arg(long, default_value_t = 0, requires = "realistic")]
+        seed: u64,
         /// Configuration file (JSON: {"robot", "object", "mpc"}).
         #[arg(long)]
         config: Option<PathBuf>,
@@ -571,6 +576,7 @@ async fn run(command: Command, local: Option<String>) -> Result<bool, Failure> {
             realtime,
             plant,
             realistic,
+            seed,
             config,
             quiet,
             server_log: _,
@@ -581,7 +587,7 @@ async fn run(command: Command, local: Option<String>) -> Result<bool, Failure> {
             let is_local = local.is_some();
             let address = local.or(server).expect("a server address");
             let plant_settings = if realistic {
-                PlantSettings::realistic(plant, 0)
+                PlantSettings::realistic(plant, seed)
             } else {
                 PlantSettings::nominal(plant)
             };
@@ -753,13 +759,22 @@ fn parse() -> Result<Cli, ExitCode> {
             }
             _ => {
                 let rendered = e.render().to_string();
-                let first = rendered
-                    .lines()
-                    .find(|l| !l.trim().is_empty())
+                let mut lines = rendered.lines().skip_while(|l| l.trim().is_empty());
+                let mut first = lines
+                    .next()
                     .unwrap_or("invalid arguments")
                     .trim()
                     .trim_start_matches("error: ")
                     .to_string();
+                // clap lists what a message refers to on the indented
+                // lines after it ("not provided:\n  --realistic").
+                if first.ends_with(':') {
+                    let items: Vec<&str> = lines
+                        .take_while(|l| l.starts_with(' ') && !l.trim().is_empty())
+                        .map(str::trim)
+                        .collect();
+                    first = format!("{first} {}", items.join(", "));
+                }
                 eprintln!("error: {first} (see `freepush --help`)");
                 Err(ExitCode::from(2))
             }

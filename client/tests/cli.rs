@@ -22,6 +22,7 @@ fn bad_flags_are_one_line_and_exit_2() {
         &["demo", "--bogus"][..],
         &["demo", "--goal-distance", "-1"],
         &["demo", "--time-limit", "nan"],
+        &["demo", "--seed", "3"],
         &["load", "--sessions", "0"],
         &["load", "--duration", "100000"],
         &["load", "--rate", "0"],
@@ -33,6 +34,13 @@ fn bad_flags_are_one_line_and_exit_2() {
         assert_eq!(err.lines().count(), 1, "{args:?}: {err}");
         assert!(err.starts_with("error: "), "{args:?}: {err}");
     }
+}
+
+#[test]
+fn a_missing_flag_is_named() {
+    let out = freepush(&["demo", "--seed", "3"]);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(stderr(&out).contains("--realistic"), "{}", stderr(&out));
 }
 
 #[test]
