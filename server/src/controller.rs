@@ -94,8 +94,9 @@ const TIGHT_TURN: f64 = 0.8;
 /// terminal cost instead when that is below `TIGHT_MIN_SPEED` of the
 /// route's speed. `left60_1.0m`'s turn (0.46 m, just followed at 0.23 m/s)
 /// thus runs at the default 0.2 m/s, at which it arrives; at a
-/// `route_speed` of 0.25 it arrived slowed to 0.2 (ratio 3.45) where
-/// unslowed it ran past its goal (BENCHMARKS.md section 4).
+/// `route_speed` of 0.25 it arrived slowed to 0.2 (ratio 3.57) where
+/// unslowed it passed beside its goal and arrived only on a new route
+/// (7.98; BENCHMARKS.md section 4).
 const TIGHT_SPEED: f64 = 0.87;
 const TIGHT_MIN_SPEED: f64 = 0.75;
 /// Lateral error, m, at which a box has swung wide of a tight turn and the
@@ -284,8 +285,6 @@ pub struct Controller {
     route: Route,
     /// New routes given to `route_goal` after a stall ([`MAX_REROUTES`]).
     reroutes: u32,
-    /// Whether this step's route was drawn after a stall.
-    rerouted_now: bool,
     /// Converged cold starts, the start of later ones towards similar goals;
     /// shared by the controllers of one configuration in a worker.
     templates: Arc<Mutex<Templates>>,
@@ -383,7 +382,6 @@ impl Controller {
             route_goal: None,
             route: Route::Unplanned,
             reroutes: 0,
-            rerouted_now: false,
             templates: Arc::default(),
             friction,
             in_flight: std::collections::VecDeque::new(),
@@ -533,9 +531,7 @@ impl Controller {
     /// `[x, y, θ]` and return the command to send now.
     pub fn step(&mut self, state: &State, goal: [f64; 3]) -> Result<StepOutput, ControllerError> {
         self.observe_delay(state);
-        self.rerouted_now = false;
         let mut out = self.step_goal(state, goal)?;
-        out.rerouted = self.rerouted_now;
         self.sent(&mut out);
         Ok(out)
     }
@@ -668,6 +664,7 @@ impl Controller {
                 self.reroutes = 0;
             }
         }
+        let mut rerouted = false;
         if matches!(self.route, Route::Unplanned) {
             self.route = self.plan_route(state, goal);
         } else if matches!(self.route, Route::Terminal)
@@ -681,7 +678,7 @@ impl Controller {
             self.reroutes += 1;
             let route = self.plan_route(state, goal);
             if matches!(route, Route::Following { .. }) {
-                self.rerouted_now = true;
+                rerouted = true;
                 self.forget_solution();
                 self.route = route;
             }
@@ -705,8 +702,9 @@ impl Controller {
             return Ok(None);
         }
         let weight = self.config.mpc.route_weight;
-        self.track(state, &route, status, weight, Some(goal))
-            .map(Some)
+        let mut out = self.track(state, &route, status, weight, Some(goal))?;
+        out.rerouted = rerouted;
+        Ok(Some(out))
     }
 
     /// How a pose goal is planned from `state`: a route from where the box
