@@ -3,7 +3,7 @@
 //! input is one line on stderr naming the field, with exit code 2.
 
 use std::io::Read;
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 use freepush_config::ProtoDefaults;
 use freepush_model::{Control, State};
@@ -333,10 +333,21 @@ pub struct BenchReport {
     /// and over those that began from a template (null if none did).
     pub cold_rollout_ms: Option<f64>,
     pub cold_template_ms: Option<f64>,
+    /// The templates seeded before the scenarios, one entry per mode
+    /// (empty with `--no-seed-templates` or `--no-templates`).
+    pub seeded_templates: Vec<Seeding>,
     pub horizon: usize,
     pub hessian: crate::HessianStrategy,
     /// The first seed of the realistic rows' draws ([`Row::seed`]).
     pub seed: u64,
+}
+
+/// One [`Controller::seed_templates`] of `bench`: templates kept, and the
+/// time it took, ms.
+#[derive(Debug, Clone, Copy, Serialize)]
+pub struct Seeding {
+    pub kept: usize,
+    pub took_ms: f64,
 }
 
 /// The name of a mode as in JSON (`free`, `stable`).
@@ -539,6 +550,14 @@ pub struct BenchOutput<'a> {
     pub trace: Option<&'a mut dyn std::io::Write>,
 }
 
+/// Whether `bench` starts cold steps from templates, and whether it seeds
+/// them first ([`Controller::seed_templates`]).
+#[derive(Debug, Clone, Copy)]
+pub struct TemplateUse {
+    pub on: bool,
+    pub seeded: bool,
+}
+
 /// `bench`: the reference scenarios in closed loop on each row set, with
 /// latency figures, in each of `modes` (none: the configuration's own).
 pub fn bench(
@@ -547,7 +566,7 @@ pub fn bench(
     names: &[String],
     modes: &[MpcMode],
     limits: RunLimits,
-    templates: bool,
+    templates: TemplateUse,
     output: BenchOutput<'_>,
 ) -> Result<(), CliError> {
     let BenchOutput { json, mut trace } = output;
@@ -561,6 +580,7 @@ pub fn bench(
     let mut reports = Vec::new();
     let mut cold = Latencies::new();
     let (mut cold_rollout, mut cold_template) = (Latencies::new(), Latencies::new());
+    let mut seeding = Vec::new();
     for &mode in &modes {
         let mut config = config.clone();
         config.mpc.mode = mode;
@@ -570,7 +590,20 @@ pub fn bench(
             .map_err(|e| CliError::Input(format!("--mode {}: {e}", mode_name(mode))))?;
         let mut controller =
             Controller::new(config.clone()).map_err(|e| CliError::Runtime(e.to_string()))?;
-        controller.use_templates(templates);
+        controller.use_templates(templates.on);
+        if templates.seeded {
+            let started = Instant::now();
+            let kept = controller
+                .seed_templates()
+                .map_err(|e| CliError::Runtime(e.to_string()))?;
+            seeding.push(Seeding {
+                kept,
+                took_ms: ms(started.elapsed()),
+            });
+            if !json {
+                eprintln!("seeded {kept} templates in {:.0} ms", ms(started.elapsed()));
+            }
+        }
         for row in rows {
             for (index, scenario) in scenarios.iter().enumerate() {
                 if !json {
@@ -611,6 +644,7 @@ pub fn bench(
         cold_solve_ms: cold.quantile_ms(0.5),
         cold_rollout_ms: median(&cold_rollout),
         cold_template_ms: median(&cold_template),
+        seeded_templates: seeding,
         scenarios: reports,
         horizon: config.mpc.horizon,
         hessian: config.mpc.hessian,

@@ -134,6 +134,10 @@ const STALL_DISTANCE: f64 = 0.02;
 /// does not loop forever.
 const MAX_REROUTES: u32 = 2;
 
+/// Budget of each solve of [`Controller::seed_templates`], ms: enough for
+/// a cold start to converge (12–15 iterations, about 35 ms).
+pub const SEED_DEADLINE_MS: f64 = 500.0;
+
 /// The observed distances to the goal over the last steps.
 #[derive(Debug, Default)]
 struct Progress {
@@ -288,6 +292,10 @@ pub struct Controller {
     /// Converged cold starts, the start of later ones towards similar goals;
     /// shared by the controllers of one configuration in a worker.
     templates: Arc<Mutex<Templates>>,
+    /// This controller seeds templates ([`Controller::seed_templates`]):
+    /// it keeps Ipopt's acceptable cold starts too, where a session's
+    /// controller keeps only converged ones.
+    seeding: bool,
     /// Online friction adaptation, when on.
     friction: Option<FrictionEstimator>,
     /// The commands of the last [`MAX_DELAY_PERIODS`] steps, oldest first:
@@ -383,6 +391,7 @@ impl Controller {
             route: Route::Unplanned,
             reroutes: 0,
             templates: Arc::default(),
+            seeding: false,
             friction,
             in_flight: std::collections::VecDeque::new(),
             delay_estimator: config_estimate.then(|| DelayEstimator::new(prior_delay)),
@@ -438,6 +447,33 @@ impl Controller {
     /// same configuration: a template is a solution of its OCP).
     pub fn share_templates(&mut self, templates: Arc<Mutex<Templates>>) {
         self.templates = templates;
+    }
+
+    /// Fills the templates with converged first steps from rest towards
+    /// the goals of [`crate::template::seed_goals`] (robot at the origin
+    /// facing +x, the box ahead of it with d = 0 and φ = 0; each goal's
+    /// heading 0), so that a session's first step from rest begins from a
+    /// template although no cold start has converged before it: the cold
+    /// iteration budget (`mpc.cold_iterations`) cuts most of them short,
+    /// and only converged ones are kept. The solves run without that
+    /// budget and with [`SEED_DEADLINE_MS`], on a controller of the same
+    /// configuration that shares these templates; solves that end at
+    /// Ipopt's acceptable level (100 × `mpc.tol`) are kept too. Returns how
+    /// many are kept (none with templates off; stuck plans are not kept).
+    pub fn seed_templates(&self) -> Result<usize, ControllerError> {
+        let mut config = self.config.clone();
+        config.mpc.deadline_ms = SEED_DEADLINE_MS;
+        config.mpc.cold_iterations = 0;
+        let mut seeder = Controller::new(config)?;
+        seeder.share_templates(self.templates.clone());
+        seeder.seeding = true;
+        let start: State = [0.0; freepush_model::NX];
+        let object = seeder.solver.problem().model().object_pose(&start);
+        for [x, y] in crate::template::seed_goals() {
+            seeder.reset();
+            seeder.step(&start, [object[0] + x, object[1] + y, 0.0])?;
+        }
+        Ok(self.templates().len())
     }
 
     fn templates(&self) -> MutexGuard<'_, Templates> {
@@ -979,7 +1015,12 @@ impl Controller {
             out.plan = plan.clone();
             // A converged cold start that moves the box is a template for
             // later ones (a stuck plan would teach them to stay put).
-            if let Some(key) = key.filter(|_| report.status == Status::Converged) {
+            let kept = match report.status {
+                Status::Converged => true,
+                Status::Acceptable => self.seeding,
+                _ => false,
+            };
+            if let Some(key) = key.filter(|_| kept) {
                 if !self.is_stuck(&solution.x) {
                     self.templates().insert(key, &solution);
                 }
@@ -1239,6 +1280,41 @@ fn shift_solution(problem: &PushProblem, prev: &Solution, out: &mut Solution, st
 mod tests {
     use super::*;
     use std::f64::consts::FRAC_PI_4;
+
+    #[test]
+    fn seeded_templates_start_a_first_step_from_rest_and_keep_its_outcome() {
+        let config = Config::default();
+        let mut seeded = Controller::new(config.clone()).unwrap();
+        let kept = seeded.seed_templates().unwrap();
+        // Most of the grid converges without the cold budget; what is not
+        // kept is left to the rollouts.
+        let grid = crate::template::seed_goals().len();
+        assert!(kept * 2 > grid, "kept {kept} of {grid}");
+        // A goal between the grid's points, from another pose: the moved
+        // template starts the step, and the step's plan moves the box.
+        let mut state: State = [0.0; NX];
+        state[ix::X] = 1.0;
+        state[ix::Y] = -2.0;
+        state[ix::THETA] = 0.7;
+        let object = seeded.solver.problem().model().object_pose(&state);
+        let (s, c) = state[ix::THETA].sin_cos();
+        let (ahead, left) = (1.6, 0.6);
+        let goal = [
+            object[0] + c * ahead - s * left,
+            object[1] + s * ahead + c * left,
+            1.0,
+        ];
+        let out = seeded.step(&state, goal).unwrap();
+        assert!(out.templated);
+        assert_eq!(out.source, CommandSource::Plan);
+        let mut rollout = Controller::new(config).unwrap();
+        let cold = rollout.step(&state, goal).unwrap();
+        assert!(!cold.templated);
+        // Both plans push the box the same way (the same first command up
+        // to what the cut cold start leaves open).
+        assert!(out.command.v > 0.0 && cold.command.v > 0.0);
+        assert!((out.command.omega - cold.command.omega).abs() < 0.2);
+    }
 
     #[test]
     fn steps_report_the_friction_they_planned_with_only_when_adapting() {

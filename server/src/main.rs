@@ -66,6 +66,12 @@ enum Command {
         /// an earlier scenario's cold start (the controller's default).
         #[arg(long)]
         no_templates: bool,
+        /// Do not seed the templates before the scenarios with converged
+        /// first steps towards a grid of goals (as a server does for its
+        /// default configuration at start-up), so that only earlier
+        /// scenarios' cold starts make templates.
+        #[arg(long)]
+        no_seed_templates: bool,
         /// First seed of the realistic rows' draws (the box's mass and μ,
         /// the pose noise): scenario number i uses seed + i. Other seeds
         /// check that a result is not one draw's luck.
@@ -117,6 +123,7 @@ fn run(cli: Cli) -> Result<bool, CliError> {
             goal_tolerance,
             time_limit,
             no_templates,
+            no_seed_templates,
             seed,
             trace,
         }) => {
@@ -153,7 +160,10 @@ fn run(cli: Cli) -> Result<bool, CliError> {
                     tolerance: goal_tolerance,
                     time_limit,
                 },
-                !no_templates,
+                cli::TemplateUse {
+                    on: !no_templates,
+                    seeded: !no_templates && !no_seed_templates,
+                },
                 cli::BenchOutput {
                     json,
                     trace: trace.as_mut().map(|w| w as &mut dyn std::io::Write),

@@ -71,14 +71,17 @@ impl Key {
         let pose = [x0[ix::X], x0[ix::Y], x0[ix::THETA]];
         let (s, c) = pose[2].sin_cos();
         let (dx, dy) = (goal[0] - pose[0], goal[1] - pose[1]);
+        // A route's problem tracks the route, whose end heading is its
+        // line's: the goal's own heading does not enter it.
+        let heading = if tracking {
+            0.0
+        } else {
+            freepush_model::contact::wrap_angle(goal[2] - pose[2])
+        };
         Self {
             tracking,
             pose,
-            goal: [
-                c * dx + s * dy,
-                -s * dx + c * dy,
-                freepush_model::contact::wrap_angle(goal[2] - pose[2]),
-            ],
+            goal: [c * dx + s * dy, -s * dx + c * dy, heading],
             state: RELATIVE.map(|i| x0[i]),
         }
     }
@@ -173,6 +176,16 @@ impl Templates {
         self.entries.push_back((key, slot));
     }
 
+    /// Templates kept.
+    pub fn len(&self) -> usize {
+        self.entries.len()
+    }
+
+    /// Whether none is kept.
+    pub fn is_empty(&self) -> bool {
+        self.entries.is_empty()
+    }
+
     /// Templates kept, and buffers allocated for them.
     #[cfg(test)]
     fn counts(&self) -> (usize, usize) {
@@ -202,6 +215,28 @@ impl Templates {
         true
     }
 }
+
+/// The goals [`crate::controller::Controller::seed_templates`] solves
+/// for, in the frame of a box at rest ahead of the robot: a grid 0.5 m
+/// apart from 0.5 m to 3 m ahead and 2 m to either side, at least 0.75 m
+/// from the box. Every goal of that area is within 0.36 m of one, inside
+/// the 0.4 m a template is used for (`GOAL_POSITION_TOL`).
+pub fn seed_goals() -> Vec<[f64; 2]> {
+    let mut goals = Vec::new();
+    for i in 1..=6 {
+        for j in -4..=4 {
+            let (x, y) = (0.5 * f64::from(i), 0.5 * f64::from(j));
+            if x.hypot(y) >= SEED_MIN_DISTANCE {
+                goals.push([x, y]);
+            }
+        }
+    }
+    goals
+}
+
+/// Goals nearer the box than this are not seeded: their routes are tight
+/// turns or the terminal cost, whose first plans depend on the exact goal.
+const SEED_MIN_DISTANCE: f64 = 0.75;
 
 /// Moves a solution planned from the robot pose `from` to one planned
 /// from `to`: planned poses by the rigid motion between the two, the
@@ -276,6 +311,45 @@ mod tests {
         let mut moving = state([0.0, 0.0, 0.0], 0.0);
         moving[ix::V] = 0.1;
         assert!(Key::new(false, &moving, [1.5, 0.5, 0.3]).is_none());
+    }
+
+    #[test]
+    fn a_route_problem_s_key_does_not_depend_on_the_goal_s_heading() {
+        let rest = state([0.0, 0.0, 0.0], 0.0);
+        let mut t = Templates::default();
+        t.insert(
+            Key::new(true, &rest, [1.5, 0.5, 0.0]).unwrap(),
+            &Solution::default(),
+        );
+        let turned = Key::new(true, &rest, [1.5, 0.5, 2.5]).unwrap();
+        assert_eq!(t.nearest(&turned, 0.01), Some(0));
+        // The terminal cost weighs the heading: there it is part of the key.
+        let mut t = Templates::default();
+        t.insert(
+            Key::new(false, &rest, [1.5, 0.5, 0.0]).unwrap(),
+            &Solution::default(),
+        );
+        assert!(t
+            .nearest(&Key::new(false, &rest, [1.5, 0.5, 2.5]).unwrap(), 1.0)
+            .is_none());
+    }
+
+    #[test]
+    fn the_seeded_goals_cover_the_area_ahead_within_the_template_tolerance() {
+        let goals = seed_goals();
+        for i in 0..=50 {
+            for j in -40..=40 {
+                let (x, y) = (0.5 + 0.05 * f64::from(i), 0.05 * f64::from(j));
+                if x.hypot(y) < 1.0 {
+                    continue;
+                }
+                let nearest = goals
+                    .iter()
+                    .map(|g| (g[0] - x).hypot(g[1] - y))
+                    .fold(f64::INFINITY, f64::min);
+                assert!(nearest <= 0.36, "({x}, {y}) is {nearest} m from a seed");
+            }
+        }
     }
 
     #[test]

@@ -37,7 +37,7 @@ use tokio::sync::{mpsc, oneshot, watch};
 use super::capacity::{self, BusyWindow, Refusal, SessionLoad, WorkerLoad};
 use super::protocol::{self as wire, request, response};
 use super::stats::Stats;
-use super::worker::WORKER_INDEX_ENV;
+use super::worker::{WORKER_INDEX_ENV, WORKER_SEED_ENV};
 
 /// Why a worker request failed.
 #[derive(Debug, Clone, thiserror::Error)]
@@ -446,7 +446,8 @@ pub struct Pool {
     slots: Vec<Arc<Slot>>,
     next_id: AtomicU64,
     exe: PathBuf,
-    log_env: Vec<(String, String)>,
+    /// Environment of every worker (log settings, template seeding).
+    worker_env: Vec<(String, String)>,
     shutting_down: AtomicBool,
     shutdown: watch::Sender<bool>,
     supervisors: Mutex<Vec<tokio::task::JoinHandle<()>>>,
@@ -554,7 +555,7 @@ impl Pool {
     /// Starts `n` workers and waits until each answers a ping.
     pub async fn start(
         n: usize,
-        log_env: Vec<(String, String)>,
+        worker_env: Vec<(String, String)>,
         stats: Arc<Stats>,
         target_utilisation: f64,
     ) -> Result<Arc<Pool>, String> {
@@ -572,7 +573,7 @@ impl Pool {
                 .collect(),
             next_id: AtomicU64::new(1),
             exe,
-            log_env,
+            worker_env,
             shutting_down: AtomicBool::new(false),
             shutdown: watch::channel(false).0,
             supervisors: Mutex::new(Vec::new()),
@@ -908,7 +909,10 @@ pub(crate) fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
     m.lock().unwrap_or_else(|p| p.into_inner())
 }
 
-fn spawn_worker(pool: &Pool, slot: &Slot) -> std::io::Result<Child> {
+/// Starts a worker; `first` is the slot's first one. Only the first
+/// seeds templates: a restarted worker would keep the sessions pinned to
+/// it waiting for its seeding.
+fn spawn_worker(pool: &Pool, slot: &Slot, first: bool) -> std::io::Result<Child> {
     let mut cmd = Command::new(&pool.exe);
     cmd.arg("worker")
         .env(WORKER_INDEX_ENV, slot.index.to_string())
@@ -916,8 +920,11 @@ fn spawn_worker(pool: &Pool, slot: &Slot) -> std::io::Result<Child> {
         .stdout(Stdio::piped())
         .stderr(Stdio::inherit())
         .kill_on_drop(true);
-    for (k, v) in &pool.log_env {
+    for (k, v) in &pool.worker_env {
         cmd.env(k, v);
+    }
+    if !first {
+        cmd.env(WORKER_SEED_ENV, "0");
     }
     cmd.spawn()
 }
@@ -938,7 +945,7 @@ async fn supervise(
             break;
         }
         generation += 1;
-        let mut child = match spawn_worker(&pool, &slot) {
+        let mut child = match spawn_worker(&pool, &slot, generation == 1) {
             Ok(c) => c,
             Err(e) => {
                 tracing::error!(worker = slot.index, error = %e, "cannot start a solver worker");

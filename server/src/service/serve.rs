@@ -77,6 +77,13 @@ pub struct ServeArgs {
     /// Log line format on stderr.
     #[arg(long, env = "FREEPUSH_LOG_FORMAT", value_enum, default_value_t = LogFormat::Text)]
     pub log_format: LogFormat,
+    /// Do not seed each worker's cold-start templates for the default
+    /// configuration at start-up (about 1.5 s of solves per worker, before
+    /// the server answers; a session's first step from rest then starts
+    /// from a rollout until a cold start of its own configuration has
+    /// converged).
+    #[arg(long, env = "FREEPUSH_NO_SEED_TEMPLATES")]
+    pub no_seed_templates: bool,
 }
 
 impl ServeArgs {
@@ -155,6 +162,10 @@ fn worker_env(args: &ServeArgs) -> Vec<(String, String)> {
         (
             "FREEPUSH_LOG_FORMAT".to_string(),
             args.log_format.name().to_string(),
+        ),
+        (
+            super::worker::WORKER_SEED_ENV.to_string(),
+            if args.no_seed_templates { "0" } else { "1" }.to_string(),
         ),
     ]
 }

@@ -24,6 +24,9 @@ use super::convert;
 
 /// Env var the front sets to tell a worker its index (for logs).
 pub const WORKER_INDEX_ENV: &str = "FREEPUSH_WORKER_INDEX";
+/// Whether the worker seeds the default configuration's templates at
+/// start-up (`1`, the server's default) or not (`0`; also when unset).
+pub const WORKER_SEED_ENV: &str = "FREEPUSH_WORKER_SEED_TEMPLATES";
 
 struct Worker {
     sessions: HashMap<u64, Controller>,
@@ -108,6 +111,34 @@ fn step_result(out: &StepOutput, include_plan: bool) -> wire::StepResult {
 }
 
 impl Worker {
+    /// Seeds the templates of the default configuration, which sessions
+    /// that open with it then share ([`Controller::seed_templates`]). A
+    /// failure only costs the seeding: it is logged.
+    fn seed_default_templates(&mut self, index: &str) {
+        let config = Config::default();
+        let started = Instant::now();
+        let seeded = Controller::new(config.clone())
+            .map_err(|e| e.to_string())
+            .and_then(|c| {
+                c.seed_templates()
+                    .map(|kept| (c, kept))
+                    .map_err(|e| e.to_string())
+            });
+        match seeded {
+            Ok((controller, kept)) => {
+                self.templates
+                    .push((solution_config(&config), controller.templates_handle()));
+                tracing::info!(
+                    worker = %index,
+                    kept,
+                    took_ms = started.elapsed().as_secs_f64() * 1e3,
+                    "seeded the default configuration's cold-start templates"
+                );
+            }
+            Err(e) => tracing::warn!(worker = %index, error = %e, "seeding templates failed"),
+        }
+    }
+
     fn handle(&mut self, body: request::Body) -> Option<response::Body> {
         match body {
             request::Body::Ping(p) => Some(response::Body::Pong(p)),
@@ -300,6 +331,9 @@ pub fn worker_main() -> Result<(), CliError> {
         templates: Vec::new(),
     };
     tracing::debug!(worker = %index, pid = std::process::id(), "solver worker started");
+    if std::env::var(WORKER_SEED_ENV).is_ok_and(|v| v == "1") {
+        worker.seed_default_templates(&index);
+    }
     loop {
         let body = match wire::read_frame_sync(&mut input) {
             Ok(Some(b)) => b,
@@ -384,5 +418,32 @@ mod tests {
         assert_eq!(a, b);
         let e = command(&mut worker(1), vec![0.3]).unwrap_err();
         assert_eq!(e.kind, FailureKind::Internal as i32, "{e:?}");
+    }
+
+    #[test]
+    fn sessions_of_the_default_configuration_share_the_seeded_templates() {
+        let mut w = Worker {
+            sessions: HashMap::new(),
+            templates: Vec::new(),
+        };
+        w.seed_default_templates("test");
+        assert_eq!(w.templates.len(), 1);
+        let seeded = w.templates[0].1.clone();
+        assert!(!seeded.lock().unwrap().is_empty());
+        // The default configuration with another deadline is the same
+        // problem: it shares them; another horizon gets its own.
+        let mut config = Config::default();
+        config.mpc.deadline_ms = 80.0;
+        let mut other = Config::default();
+        other.mpc.horizon = 30;
+        for (session, config) in [(1, config), (2, other)] {
+            w.open(wire::Open {
+                session,
+                config: Some(config.to_proto()),
+            })
+            .unwrap();
+        }
+        assert!(Arc::ptr_eq(&w.sessions[&1].templates_handle(), &seeded));
+        assert!(!Arc::ptr_eq(&w.sessions[&2].templates_handle(), &seeded));
     }
 }
