@@ -85,17 +85,33 @@ pub struct Server {
 }
 
 impl Server {
-    /// Starts the server with `serve`'s extra flags `args`.
+    /// Starts the server with `serve`'s extra flags `args`, its workers not
+    /// seeding templates (`--no-seed-templates`): a session's first reply is
+    /// then the in-process cold solve ([`offline_plan`]), which the tests
+    /// check, and the server is up in a fraction of a second.
     pub fn start(args: &[&str]) -> Self {
         Self::start_on("127.0.0.1:0", args)
     }
 
+    /// Starts the server as deployed: its workers seed the default
+    /// configuration's templates (1–2 s before it answers).
+    pub fn start_seeded(args: &[&str]) -> Self {
+        Self::spawn("127.0.0.1:0", args, true)
+    }
+
     /// Starts the server on `listen` (for example an address a previous
-    /// server of the test had).
+    /// server of the test had), without seeding, as [`Server::start`].
     pub fn start_on(listen: &str, args: &[&str]) -> Self {
+        Self::spawn(listen, args, false)
+    }
+
+    fn spawn(listen: &str, args: &[&str], seeded: bool) -> Self {
         let mut cmd = Command::new(server_binary());
-        cmd.args(["serve", "--listen", listen])
-            .args(args)
+        cmd.args(["serve", "--listen", listen]);
+        if !seeded {
+            cmd.arg("--no-seed-templates");
+        }
+        cmd.args(args)
             .env("FREEPUSH_LOG", "info,freepush_server=debug")
             .env("NO_COLOR", "1")
             .stdin(Stdio::null())

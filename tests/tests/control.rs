@@ -13,8 +13,9 @@ use freepush_client::closed_loop::{LoopOptions, LoopOutcome};
 use freepush_client::config::{ConfigBuilder, Hessian};
 use freepush_client::{pb, Client};
 use freepush_e2e::{
-    effective_config, eventually, goal_ahead, goal_msg, goal_session, lock_step, model_plant,
-    observation, observe, pose, push, session_config, Server, Stream, START,
+    deadline_config, effective_config, eventually, goal_ahead, goal_msg, goal_session, lock_step,
+    model_plant, observation, observe, observed, offline_plan, pose, push, session_config, Server,
+    Stream, GOAL, START,
 };
 use freepush_plant::Plant;
 use freepush_proto::latency::brief;
@@ -316,6 +317,43 @@ async fn a_session_reconnects_and_resends_its_config_when_the_server_restarts() 
     assert_eq!(stats.active_sessions, 1, "{stats:?}");
     assert_eq!(stats.sessions[0].name, "survivor");
     session.finish().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_seeded_server_starts_a_first_step_from_rest_from_a_template() {
+    let server = Server::start_seeded(&["--workers", "1"]);
+    let mut grpc = server.grpc().await;
+    let mut stream = Stream::session(&mut grpc, goal_session(1000.0, "seeded"))
+        .await
+        .unwrap();
+    let model = effective_config(1000.0).model();
+    stream
+        .send(Msg::Observation(observation(&model, &START, 0.0, 1)))
+        .await;
+    let reply = stream.next().await.unwrap().expect("an open stream");
+    // From rolled-out guesses the same step takes the cold budget's
+    // iterations; from the seeded template fewer, to a plan that pushes
+    // the box the same way.
+    let est = model.estimate(&observed(&model, &START, 0.0), None);
+    let cold = offline_plan(&deadline_config(1000.0), &est.state, GOAL).await;
+    let cold_iterations = cold.json["iterations"].as_u64().unwrap();
+    assert!(
+        u64::from(reply.iterations) < cold_iterations,
+        "{} iterations from the template, {cold_iterations} cold",
+        reply.iterations
+    );
+    assert!(reply.v > 0.0 && cold.v > 0.0, "{reply:?} {:?}", cold.json);
+    assert!(
+        (reply.omega - cold.omega).abs() < 0.2,
+        "{reply:?} {:?}",
+        cold.json
+    );
+    stream.close();
+    let log = server.stderr_tail();
+    assert!(
+        log.contains("seeded the default configuration's cold-start templates"),
+        "{log}"
+    );
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
