@@ -1283,7 +1283,9 @@ mod tests {
 
     #[test]
     fn seeded_templates_start_a_first_step_from_rest_and_keep_its_outcome() {
-        let config = Config::default();
+        let mut config = Config::default();
+        // No deadline cuts a solve, whatever else the machine runs.
+        config.mpc.deadline_ms = 10_000.0;
         let mut seeded = Controller::new(config.clone()).unwrap();
         let kept = seeded.seed_templates().unwrap();
         // Most of the grid converges without the cold budget; what is not
@@ -1310,10 +1312,17 @@ mod tests {
         let mut rollout = Controller::new(config).unwrap();
         let cold = rollout.step(&state, goal).unwrap();
         assert!(!cold.templated);
-        // Both plans push the box the same way (the same first command up
-        // to what the cut cold start leaves open).
-        assert!(out.command.v > 0.0 && cold.command.v > 0.0);
-        assert!((out.command.omega - cold.command.omega).abs() < 0.2);
+        // Fewer iterations to a plan that pushes the box the same way (the
+        // same first command up to what the cut cold start leaves open).
+        assert!(out.iterations < cold.iterations, "{out:?} {cold:?}");
+        assert!(
+            (out.command.v - cold.command.v).abs() < 0.05,
+            "{out:?} {cold:?}"
+        );
+        assert!(
+            (out.command.omega - cold.command.omega).abs() < 0.2,
+            "{out:?} {cold:?}"
+        );
     }
 
     #[test]
