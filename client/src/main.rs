@@ -424,6 +424,12 @@ async fn demo(
         ..Default::default()
     };
     let report = |s: &closed_loop::StepRecord| {
+        if !quiet && s.reply.rerouted {
+            println!(
+                "t = {:5.1} s  the box stalled {:.3} m from the goal under the terminal cost: a new route loops round to it",
+                s.time, s.goal_distance
+            );
+        }
         if !quiet && k.is_multiple_of(every) {
             let lateral = s
                 .lateral_error
@@ -472,11 +478,12 @@ async fn demo(
     println!("server:     {}", brief(&outcome.server()));
     println!("solve:      {}", brief(&outcome.solve()));
     println!(
-        "deadline misses {} of {}, dropped observations {}, reconnects {}",
+        "deadline misses {} of {}, dropped observations {}, reconnects {}, new routes {}",
         outcome.deadline_misses(),
         outcome.steps.len(),
         outcome.dropped(),
-        outcome.reconnects
+        outcome.reconnects,
+        outcome.steps.iter().filter(|s| s.reply.rerouted).count()
     );
     // The delay the last solved step planned for (stops carry none).
     if let Some(r) = outcome
