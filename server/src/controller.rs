@@ -1022,7 +1022,11 @@ impl Controller {
             };
             if let Some(key) = key.filter(|_| kept) {
                 if !self.is_stuck(&solution.x) {
-                    self.templates().insert(key, &solution);
+                    if self.seeding {
+                        self.templates().insert_seed(key, &solution);
+                    } else {
+                        self.templates().insert(key, &solution);
+                    }
                 }
             }
             self.warm_source = Some(solution);

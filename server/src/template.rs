@@ -19,7 +19,8 @@ use freepush_model::{State, NX};
 use crate::ocp::x_index;
 
 /// Templates kept per configuration (about 17 kB each at N = 50: the primal
-/// and the three multiplier vectors); the oldest goes first.
+/// and the three multiplier vectors); the oldest that was not seeded goes
+/// first.
 const CAPACITY: usize = 64;
 
 /// How far a template may be from the start it is used for: goal position
@@ -112,7 +113,9 @@ impl Key {
 /// The templates of one controller (one OCP configuration).
 #[derive(Debug)]
 pub struct Templates {
-    entries: std::collections::VecDeque<(Key, Solution)>,
+    /// Oldest first; the flag marks a seeded one
+    /// ([`Templates::insert_seed`]).
+    entries: std::collections::VecDeque<(Key, Solution, bool)>,
     /// Buffers for the templates still to come: all [`CAPACITY`] are
     /// allocated and written at the first insert, and a kept template is
     /// copied into one, so that filling the templates over the minutes adds
@@ -155,8 +158,19 @@ impl Templates {
     }
 
     /// Keeps `solution` as the template of `key`, in place of one that is
-    /// very close to it.
+    /// very close to it; when all are taken, in place of the oldest that was
+    /// not seeded (the oldest of all if every one was).
     pub fn insert(&mut self, key: Key, solution: &Solution) {
+        self.keep(key, solution, false);
+    }
+
+    /// [`Templates::insert`] for a seeded template: later templates replace
+    /// it only when they are very close to it, or when all are seeded.
+    pub fn insert_seed(&mut self, key: Key, solution: &Solution) {
+        self.keep(key, solution, true);
+    }
+
+    fn keep(&mut self, key: Key, solution: &Solution, seeded: bool) {
         if !self.enabled {
             return;
         }
@@ -165,15 +179,18 @@ impl Templates {
         }
         let replaced = match self.nearest(&key, SAME) {
             Some(i) => self.entries.remove(i),
-            None if self.entries.len() >= CAPACITY => self.entries.pop_front(),
+            None if self.entries.len() >= CAPACITY => {
+                let oldest = self.entries.iter().position(|e| !e.2).unwrap_or(0);
+                self.entries.remove(oldest)
+            }
             None => None,
         };
         let mut slot = replaced
-            .map(|(_, s)| s)
+            .map(|(_, s, _)| s)
             .or_else(|| self.spare.pop())
             .unwrap_or_default();
         slot.clone_from(solution);
-        self.entries.push_back((key, slot));
+        self.entries.push_back((key, slot, seeded));
     }
 
     /// Templates kept.
@@ -197,7 +214,7 @@ impl Templates {
         self.entries
             .iter()
             .enumerate()
-            .filter_map(|(i, (k, _))| key.distance(k).map(|d| (i, d)))
+            .filter_map(|(i, (k, _, _))| key.distance(k).map(|d| (i, d)))
             .filter(|&(_, d)| d <= within)
             .min_by(|a, b| a.1.total_cmp(&b.1))
             .map(|(i, _)| i)
@@ -209,7 +226,7 @@ impl Templates {
         let Some(i) = self.nearest(key, 1.0) else {
             return false;
         };
-        let (from, solution) = &self.entries[i];
+        let (from, solution, _) = &self.entries[i];
         out.clone_from(solution);
         move_solution(out, from.pose, key.pose, horizon);
         true
@@ -314,6 +331,34 @@ mod tests {
     }
 
     #[test]
+    fn later_templates_take_the_place_of_the_oldest_unseeded_one() {
+        let mut t = Templates::default();
+        let key = |i: usize| {
+            let goal = [1.0 + 0.5 * i as f64, 0.0, 0.0];
+            Key::new(false, &state([0.0, 0.0, 0.0], 0.0), goal).unwrap()
+        };
+        let seeds = CAPACITY - 2;
+        for i in 0..seeds {
+            t.insert_seed(key(i), &Solution::default());
+        }
+        for i in seeds..seeds + 5 {
+            t.insert(key(i), &Solution::default());
+        }
+        // Full: the later ones went round the two unseeded places, and
+        // every seed is still there.
+        assert_eq!(t.len(), CAPACITY);
+        assert_eq!(t.entries.iter().filter(|e| e.2).count(), seeds);
+        assert!(t.nearest(&key(seeds + 4), 0.01).is_some());
+        assert!(t.nearest(&key(seeds + 3), 0.01).is_some());
+        assert!(t.nearest(&key(seeds + 2), 0.01).is_none());
+        assert!(t.nearest(&key(0), 0.01).is_some());
+        // A template very close to a seed replaces it.
+        let near = Key::new(false, &state([0.0, 0.0, 0.0], 0.0), [1.02, 0.0, 0.0]).unwrap();
+        t.insert(near, &Solution::default());
+        assert_eq!(t.entries.iter().filter(|e| e.2).count(), seeds - 1);
+    }
+
+    #[test]
     fn a_route_problem_s_key_does_not_depend_on_the_goal_s_heading() {
         let rest = state([0.0, 0.0, 0.0], 0.0);
         let mut t = Templates::default();
@@ -380,7 +425,7 @@ mod tests {
         let newest = &t.entries.back().unwrap().1;
         assert_eq!(newest.x, vec![(CAPACITY + 2) as f64; 6]);
         assert_eq!(newest.lambda, vec![-((CAPACITY + 2) as f64); 4]);
-        assert!(t.entries.iter().any(|(_, s)| s.x.as_ptr() == first));
+        assert!(t.entries.iter().any(|(_, s, _)| s.x.as_ptr() == first));
         // Off frees them.
         t.set_enabled(false);
         assert_eq!(t.counts(), (0, 0));
