@@ -62,8 +62,8 @@ enum Command {
         /// Simulated time after which a scenario counts as not reached, s.
         #[arg(long, default_value_t = freepush_server::sim::RunLimits::default().time_limit)]
         time_limit: f64,
-        /// Start every cold step from a rollout, never from a template of
-        /// an earlier scenario's cold start (the controller's default).
+        /// Start every cold step from a rollout, never from a template
+        /// (seeded, or of an earlier scenario's cold start).
         #[arg(long)]
         no_templates: bool,
         /// Do not seed the templates before the scenarios with converged

@@ -236,8 +236,9 @@ impl Templates {
 /// The goals [`crate::controller::Controller::seed_templates`] solves
 /// for, in the frame of a box at rest ahead of the robot: a grid 0.5 m
 /// apart from 0.5 m to 3 m ahead and 2 m to either side, at least 0.75 m
-/// from the box. Every goal of that area is within 0.36 m of one, inside
-/// the 0.4 m a template is used for (`GOAL_POSITION_TOL`).
+/// from the box. Every goal of that area at least 1 m from the box is
+/// within 0.36 m of one, inside the 0.4 m a template is used for
+/// (`GOAL_POSITION_TOL`).
 pub fn seed_goals() -> Vec<[f64; 2]> {
     let mut goals = Vec::new();
     for i in 1..=6 {
@@ -251,8 +252,8 @@ pub fn seed_goals() -> Vec<[f64; 2]> {
     goals
 }
 
-/// Goals nearer the box than this are not seeded: their routes are tight
-/// turns or the terminal cost, whose first plans depend on the exact goal.
+/// Grid points nearer the box than this are not seeded (the three 0.5 m
+/// from it).
 const SEED_MIN_DISTANCE: f64 = 0.75;
 
 /// Moves a solution planned from the robot pose `from` to one planned
