@@ -596,12 +596,10 @@ pub fn bench(
             let kept = controller
                 .seed_templates()
                 .map_err(|e| CliError::Runtime(e.to_string()))?;
-            seeding.push(Seeding {
-                kept,
-                took_ms: ms(started.elapsed()),
-            });
+            let took_ms = ms(started.elapsed());
+            seeding.push(Seeding { kept, took_ms });
             if !json {
-                eprintln!("seeded {kept} templates in {:.0} ms", ms(started.elapsed()));
+                eprintln!("seeded {kept} templates in {took_ms:.0} ms");
             }
         }
         for row in rows {

@@ -449,23 +449,32 @@ impl Controller {
         self.templates = templates;
     }
 
-    /// Fills the templates with converged first steps from rest towards
+    /// Fills this controller's templates as [`Controller::seed`] does for
+    /// its configuration; returns how many templates they then hold.
+    pub fn seed_templates(&self) -> Result<usize, ControllerError> {
+        Self::seed(&self.config, self.templates.clone())
+    }
+
+    /// Fills `templates` with the first steps of `config` from rest towards
     /// the goals of [`crate::template::seed_goals`] (robot at the origin
     /// facing +x, the box ahead of it with d = 0 and φ = 0; each goal's
     /// heading 0), so that a session's first step from rest begins from a
     /// template although no cold start has converged before it: the cold
     /// iteration budget (`mpc.cold_iterations`) cuts most of them short,
     /// and only converged ones are kept. The solves run without that
-    /// budget and with [`SEED_DEADLINE_MS`], on a controller of the same
-    /// configuration that shares these templates; solves that end at
-    /// Ipopt's acceptable level (100 × `mpc.tol`) are kept too. Returns how
-    /// many are kept (none with templates off; stuck plans are not kept).
-    pub fn seed_templates(&self) -> Result<usize, ControllerError> {
-        let mut config = self.config.clone();
+    /// budget and with [`SEED_DEADLINE_MS`], on a controller of `config`
+    /// that shares `templates`; solves that end converged or at Ipopt's
+    /// acceptable level (100 × `mpc.tol`) are kept, stuck plans are not.
+    /// Returns how many templates `templates` then holds.
+    pub fn seed(
+        config: &Config,
+        templates: Arc<Mutex<Templates>>,
+    ) -> Result<usize, ControllerError> {
+        let mut config = config.clone();
         config.mpc.deadline_ms = SEED_DEADLINE_MS;
         config.mpc.cold_iterations = 0;
         let mut seeder = Controller::new(config)?;
-        seeder.share_templates(self.templates.clone());
+        seeder.share_templates(templates);
         seeder.seeding = true;
         let start: State = [0.0; freepush_model::NX];
         let object = seeder.solver.problem().model().object_pose(&start);
@@ -473,7 +482,8 @@ impl Controller {
             seeder.reset();
             seeder.step(&start, [object[0] + x, object[1] + y, 0.0])?;
         }
-        Ok(self.templates().len())
+        let kept = seeder.templates().len();
+        Ok(kept)
     }
 
     fn templates(&self) -> MutexGuard<'_, Templates> {

@@ -233,7 +233,7 @@ impl Templates {
     }
 }
 
-/// The goals [`crate::controller::Controller::seed_templates`] solves
+/// The goals [`crate::controller::Controller::seed`] solves
 /// for, in the frame of a box at rest ahead of the robot: a grid 0.5 m
 /// apart from 0.5 m to 3 m ahead and 2 m to either side, at least 0.75 m
 /// from the box. Every goal of that area at least 1 m from the box is
@@ -252,8 +252,8 @@ pub fn seed_goals() -> Vec<[f64; 2]> {
     goals
 }
 
-/// Grid points nearer the box than this are not seeded (the three 0.5 m
-/// from it).
+/// Grid points nearer the box than this are not seeded: the three
+/// nearest, 0.5 m ahead of it and 0.5 m ahead and to either side.
 const SEED_MIN_DISTANCE: f64 = 0.75;
 
 /// Moves a solution planned from the robot pose `from` to one planned

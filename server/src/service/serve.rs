@@ -78,8 +78,8 @@ pub struct ServeArgs {
     #[arg(long, env = "FREEPUSH_LOG_FORMAT", value_enum, default_value_t = LogFormat::Text)]
     pub log_format: LogFormat,
     /// Do not seed each worker's cold-start templates for the default
-    /// configuration at start-up (about 1.5 s of solves per worker, before
-    /// the server answers; a session's first step from rest then starts
+    /// configuration at start-up (1–2 s of solves per worker on an idle
+    /// 2-core machine, before the server answers; a session's first step from rest then starts
     /// from a rollout until a cold start of its own configuration has
     /// converged).
     #[arg(long, env = "FREEPUSH_NO_SEED_TEMPLATES")]

@@ -112,22 +112,15 @@ fn step_result(out: &StepOutput, include_plan: bool) -> wire::StepResult {
 
 impl Worker {
     /// Seeds the templates of the default configuration, which sessions
-    /// that open with it then share ([`Controller::seed_templates`]). A
-    /// failure only costs the seeding: it is logged.
+    /// that open with it then share ([`Controller::seed`]). A failure only
+    /// costs the seeding: it is logged.
     fn seed_default_templates(&mut self, index: &str) {
         let config = Config::default();
         let started = Instant::now();
-        let seeded = Controller::new(config.clone())
-            .map_err(|e| e.to_string())
-            .and_then(|c| {
-                c.seed_templates()
-                    .map(|kept| (c, kept))
-                    .map_err(|e| e.to_string())
-            });
-        match seeded {
-            Ok((controller, kept)) => {
-                self.templates
-                    .push((solution_config(&config), controller.templates_handle()));
+        let templates = Arc::<Mutex<Templates>>::default();
+        match Controller::seed(&config, templates.clone()) {
+            Ok(kept) => {
+                self.templates.push((solution_config(&config), templates));
                 tracing::info!(
                     worker = %index,
                     kept,
