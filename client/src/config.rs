@@ -143,6 +143,10 @@ impl MpcBuilder {
         route_finish_length: f64,
         /// Pose goals with a route: how much heavier its weights are over the finish
         route_finish_factor: f64,
+        /// Pose goals with a route: box speed on its straight parts, m/s (unset: `robot.v_max`)
+        route_cruise_speed: f64,
+        /// Pose goals with a route: length of its approach at `route_speed`, m
+        route_approach_length: f64,
         /// Stable mode: contact friction bounding the curvature
         stable_contact_mu: f64,
         /// Actuation delay of the robot stack, control periods (planned ahead over)

@@ -24,7 +24,9 @@
 //! ([`crate::config::MpcSettings::route_speed`]): the first step for a goal
 //! draws an arc and a line from the box to it
 //! ([`freepush_config::path::route`]) and every step tracks it as a path,
-//! so the box arrives at the route's speed; under the terminal cost alone
+//! its reference running at the route's speed on the turn and over the
+//! approach to the goal and at the cruise speed on the straight between
+//! (`SpeedProfile`), so the box arrives in a time set by the route; under the terminal cost alone
 //! the plan arrives at the end of its receding horizon and the box creeps
 //! in (BENCHMARKS.md section 4). A box that stalls under the terminal cost
 //! once its route has ended beside the goal gets a new route from where it
@@ -854,10 +856,24 @@ impl Controller {
         };
         let finish_factor = self.config.mpc.route_finish_factor;
         let delay = self.delay_periods();
+        // A route runs at its cruise speed on the straight; a path at its
+        // own speed throughout.
+        let profile = match pose_goal {
+            Some(_) => SpeedProfile::route(
+                path,
+                self.config.route_cruise_speed(),
+                self.config.mpc.route_approach_length,
+            ),
+            None => SpeedProfile::constant(path),
+        };
+        let mut s = status.progress;
+        for _ in 0..delay {
+            s = profile.advance(path, s, dt);
+        }
         let refs = self.solver.problem_mut().references_mut();
-        for (i, r) in refs.iter_mut().enumerate() {
+        for r in refs.iter_mut() {
             // The plan starts `delay_periods` after the measured box.
-            let s = status.progress + path.speed() * dt * (i + 1 + delay) as f64;
+            s = profile.advance(path, s, dt);
             *r = reference(s);
             if s > finish_from {
                 r.lateral_weight *= finish_factor;
@@ -866,7 +882,7 @@ impl Controller {
         }
         // The terminal goal: the last reference, or the end of a path that
         // holds it once the horizon reaches past it.
-        let s_end = status.progress + path.speed() * dt * (n + delay) as f64;
+        let s_end = s;
         let last = refs[n - 1];
         let goal = if s_end <= length || run_through {
             [last.point[0], last.point[1], last.heading]
@@ -1181,6 +1197,54 @@ impl Controller {
     }
 }
 
+/// How fast a tracking step's reference moves along its path.
+#[derive(Debug, Clone, Copy)]
+struct SpeedProfile {
+    /// The path's own speed, m/s.
+    speed: f64,
+    /// Speed on the straight parts before `approach_from`, m/s.
+    cruise: f64,
+    /// Arc length from which the path's own speed holds again, m.
+    approach_from: f64,
+}
+
+impl SpeedProfile {
+    /// The path's speed throughout.
+    fn constant(path: &BoxPath) -> Self {
+        Self {
+            speed: path.speed(),
+            cruise: path.speed(),
+            approach_from: f64::NEG_INFINITY,
+        }
+    }
+
+    /// A route's (`mpc.route_cruise_speed`): `cruise` on the straight parts
+    /// up to `approach` before the end, the route's own speed on its turns
+    /// (where the robot's turn rate bounds how fast the box can follow)
+    /// and over the approach (where the box's lateral swing must die down
+    /// before the goal).
+    fn route(path: &BoxPath, cruise: f64, approach: f64) -> Self {
+        Self {
+            speed: path.speed(),
+            cruise,
+            approach_from: path.length() - approach,
+        }
+    }
+
+    fn speed_at(&self, path: &BoxPath, s: f64) -> f64 {
+        if s < self.approach_from && straight_at(path, s) {
+            self.cruise
+        } else {
+            self.speed
+        }
+    }
+
+    /// The reference one period of `dt` after arc length `s`.
+    fn advance(&self, path: &BoxPath, s: f64, dt: f64) -> f64 {
+        s + self.speed_at(path, s) * dt
+    }
+}
+
 /// Whether `path` is straight at arc length `s`: its direction changes by
 /// less than [`STRAIGHT_TURN`] between [`STRAIGHT_SPAN`] before and after.
 fn straight_at(path: &BoxPath, s: f64) -> bool {
@@ -1482,6 +1546,60 @@ mod tests {
         let mut c = Controller::new(off).unwrap();
         c.step(&state, goal).unwrap();
         assert!(weights(&mut c).iter().all(|&w| w == 0.0));
+    }
+
+    #[test]
+    fn a_route_cruises_on_its_line_and_slows_on_its_arc_and_its_approach() {
+        // The route of the test above: arc of about 0.57 m, then a line.
+        let start = [0.0, 0.0, 0.0];
+        let goal = [1.5 * FRAC_PI_4.cos(), 1.5 * FRAC_PI_4.sin()];
+        let points = freepush_config::path::route(start, goal, 0.6).unwrap();
+        let path = BoxPath::new(points, None, 0.2, PathFinish::Stop).unwrap();
+        let arc = 0.6 * (path.heading_at(path.length()) - start[2]);
+        let profile = SpeedProfile::route(&path, 0.3, 0.5);
+        let step = |s: f64| (profile.advance(&path, s, 0.1) - s) / 0.1;
+        for s in [0.05, 0.3, arc - 0.15] {
+            assert!((step(s) - 0.2).abs() < 1e-12, "on the arc at {s}");
+        }
+        for s in [arc + 0.15, path.length() - 0.55] {
+            assert!((step(s) - 0.3).abs() < 1e-12, "on the line at {s}");
+        }
+        for s in [path.length() - 0.45, path.length(), path.length() + 0.5] {
+            assert!((step(s) - 0.2).abs() < 1e-12, "on the approach at {s}");
+        }
+        // A path keeps its own speed everywhere.
+        let constant = SpeedProfile::constant(&path);
+        for s in [0.05, arc + 0.15, path.length()] {
+            assert!((constant.advance(&path, s, 0.1) - s - 0.02).abs() < 1e-12);
+        }
+    }
+
+    #[test]
+    fn a_straight_route_spaces_its_references_at_the_cruise_speed() {
+        // Straight ahead 2 m from rest: the horizon's 5 s at 0.3 m/s reach
+        // 1.5 m, short of the approach's last 0.5 m.
+        let config = Config::default();
+        assert_eq!(config.route_cruise_speed(), config.robot.v_max);
+        let state: State = [0.0; NX];
+        let box_at = config.model().object_pose(&state);
+        let spacing = |config: Config| -> Vec<f64> {
+            let mut c = Controller::new(config).unwrap();
+            c.step(&state, [box_at[0] + 2.0, box_at[1], 0.0]).unwrap();
+            let refs = c.solver.problem_mut().references_mut();
+            refs.windows(2)
+                .map(|w| (w[1].point[0] - w[0].point[0]).hypot(w[1].point[1] - w[0].point[1]))
+                .collect()
+        };
+        let cruise = spacing(config.clone());
+        assert!(
+            cruise.iter().all(|&d| (d - 0.03).abs() < 1e-9),
+            "{cruise:?}"
+        );
+        // Cruise at the route's speed: one speed throughout.
+        let mut one = config;
+        one.mpc.route_cruise_speed = Some(one.mpc.route_speed);
+        let one = spacing(one);
+        assert!(one.iter().all(|&d| (d - 0.02).abs() < 1e-9), "{one:?}");
     }
 
     #[test]

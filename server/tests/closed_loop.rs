@@ -188,8 +188,10 @@ fn routes_deliver_sooner_than_the_terminal_cost_on_the_physics_plant() {
 #[test]
 fn a_box_that_ran_past_its_goal_is_brought_back_along_a_new_route() {
     let mut config = config();
+    // At one speed throughout, the turn's, and undamped, the box swings
+    // wide enough to pass beside its goal.
     config.mpc.route_speed = 0.25;
-    // Undamped, the box swings wide enough to pass beside its goal.
+    config.mpc.route_cruise_speed = Some(0.25);
     config.mpc.contact_angle_weight = 0.0;
     let model = config.model();
     let scenario = Scenario::reference(&model)

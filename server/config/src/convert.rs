@@ -197,6 +197,12 @@ pub fn config_from_proto(
             "mpc.route_finish_factor",
             m.route_finish_factor,
         )?;
+        mpc.route_cruise_speed = opt_finite("mpc.route_cruise_speed", m.route_cruise_speed)?;
+        set(
+            &mut mpc.route_approach_length,
+            "mpc.route_approach_length",
+            m.route_approach_length,
+        )?;
         if let Some(k) = m.delay_periods {
             mpc.delay_periods = k as usize;
         }
@@ -336,6 +342,8 @@ pub fn config_to_proto(c: &Config) -> pb::Config {
             route_weight: Some(m.route_weight),
             route_finish_length: Some(m.route_finish_length),
             route_finish_factor: Some(m.route_finish_factor),
+            route_cruise_speed: m.route_cruise_speed,
+            route_approach_length: Some(m.route_approach_length),
             mode: match m.mode {
                 MpcMode::Free => pb::MpcMode::Free,
                 MpcMode::Stable => pb::MpcMode::Stable,
@@ -856,6 +864,8 @@ mod tests {
                 route_weight: Some(0.7),
                 route_finish_length: Some(0.5),
                 route_finish_factor: Some(2.0),
+                route_cruise_speed: Some(0.25),
+                route_approach_length: Some(0.7),
                 // Stable mode refuses min_push_force: its mapping has its own test.
                 mode: pb::MpcMode::Free as i32,
                 stable_contact_mu: Some(0.4),
@@ -935,6 +945,10 @@ mod tests {
             (0.3, 0.8, 0.7)
         );
         assert_eq!((m.route_finish_length, m.route_finish_factor), (0.5, 2.0));
+        assert_eq!(
+            (m.route_cruise_speed, m.route_approach_length),
+            (Some(0.25), 0.7)
+        );
         assert_eq!(m.mode, MpcMode::Free);
         assert_eq!(m.stable_contact_mu, 0.4);
         assert_eq!((m.delay_periods, m.estimate_delay), (2, false));
@@ -1166,6 +1180,28 @@ mod tests {
                     ..Default::default()
                 })),
                 "config.mpc.route_finish_factor",
+            ),
+            (
+                // Faster than the robot can go (v_max 0.3 by default).
+                session(mpc(pb::MpcSettings {
+                    route_cruise_speed: Some(0.35),
+                    ..Default::default()
+                })),
+                "config.mpc.route_cruise_speed",
+            ),
+            (
+                session(mpc(pb::MpcSettings {
+                    route_cruise_speed: Some(0.0),
+                    ..Default::default()
+                })),
+                "config.mpc.route_cruise_speed",
+            ),
+            (
+                session(mpc(pb::MpcSettings {
+                    route_approach_length: Some(-0.1),
+                    ..Default::default()
+                })),
+                "config.mpc.route_approach_length",
             ),
             (
                 session(mpc(pb::MpcSettings {

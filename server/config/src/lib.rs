@@ -65,7 +65,24 @@ impl Config {
                 ),
             ));
         }
+        if let Some(c) = self.mpc.route_cruise_speed {
+            if c > self.robot.v_max {
+                return Err(ParamError::new(
+                    "mpc.route_cruise_speed",
+                    format!(
+                        "must be at most robot.v_max ({}), got {c}",
+                        self.robot.v_max
+                    ),
+                ));
+            }
+        }
         Ok(())
+    }
+
+    /// Pose goals with a route: the box speed on its straight parts, m/s
+    /// (`mpc.route_cruise_speed`, or `robot.v_max` when unset).
+    pub fn route_cruise_speed(&self) -> f64 {
+        self.mpc.route_cruise_speed.unwrap_or(self.robot.v_max)
     }
 
     pub fn model(&self) -> Model {

@@ -177,6 +177,24 @@ pub struct MpcSettings {
     /// 0.03 m, where 3 left one box 7.8 cm past its goal (BENCHMARKS.md
     /// section 4, "The finish over other draws"). Range [1, 1000].
     pub route_finish_factor: f64,
+    /// Pose goals with a route: box speed along the route's straight parts,
+    /// m/s, up to `route_approach_length` before its end; the turns and
+    /// the approach are followed at `route_speed`, where the robot's turn
+    /// rate and the box's lateral swing limit what it can follow. Unset:
+    /// `robot.v_max`. Set it to `route_speed` to follow the whole route at
+    /// one speed (the behaviour before it existed). Default unset: over
+    /// seven seed sets of the physics plant's realistic rows every goal
+    /// still arrived within 0.03 m, with median time ratios 2.18–2.40
+    /// against 2.46–2.61 and one new route against four or five; warm
+    /// steps cost about 1 ms more (BENCHMARKS.md section 4, "Faster on the
+    /// straight"). Range (0, robot.v_max].
+    pub route_cruise_speed: Option<f64>,
+    /// Pose goals with a route: over its last this many metres the box is
+    /// brought in at `route_speed` instead of `route_cruise_speed`, so its
+    /// lateral swing has died down when it comes to the goal. Default 0.5
+    /// (0.4 and 0.3 arrived sooner and needed new routes on more draws).
+    /// Range [0, 100].
+    pub route_approach_length: f64,
     /// Free pushing (default) or the stable-pushing baseline, which holds
     /// φ and d at their measured values and bounds the curvature as the
     /// contact friction allows (see `stable_contact_mu`).
@@ -229,6 +247,8 @@ impl Default for MpcSettings {
             route_weight: 0.3,
             route_finish_length: 0.25,
             route_finish_factor: 6.0,
+            route_cruise_speed: None,
+            route_approach_length: 0.5,
             mode: MpcMode::default(),
             stable_contact_mu: 0.1,
             delay_periods: 0,
@@ -326,6 +346,15 @@ impl MpcSettings {
             self.route_finish_factor,
             1.0,
             1000.0,
+        )?;
+        if let Some(c) = self.route_cruise_speed {
+            check_range("mpc.route_cruise_speed", c, 1e-3, 5.0)?;
+        }
+        check_range(
+            "mpc.route_approach_length",
+            self.route_approach_length,
+            0.0,
+            100.0,
         )?;
         check_count(
             "mpc.delay_periods",

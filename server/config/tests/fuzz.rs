@@ -158,7 +158,7 @@ fn mpc() -> impl Strategy<Value = pb::MpcSettings> {
             count(),
             proptest::option::of(any::<bool>()),
         ),
-        (count(), count(), field(), field()),
+        (count(), count(), field(), field(), field(), field()),
     )
         .prop_map(
             |(
@@ -175,7 +175,14 @@ fn mpc() -> impl Strategy<Value = pb::MpcSettings> {
                 (phi_max_deg, d_margin, min_push_force, deadline_ms, max_iter, hessian, tol),
                 (route_speed, route_radius, route_weight, mode, stable_contact_mu),
                 (route_finish_length, route_finish_factor, delay_periods, estimate_delay),
-                (warm_iterations, cold_iterations, truncate_violation, contact_angle_weight),
+                (
+                    warm_iterations,
+                    cold_iterations,
+                    truncate_violation,
+                    contact_angle_weight,
+                    route_cruise_speed,
+                    route_approach_length,
+                ),
             )| pb::MpcSettings {
                 horizon,
                 dt,
@@ -201,6 +208,8 @@ fn mpc() -> impl Strategy<Value = pb::MpcSettings> {
                 route_weight,
                 route_finish_length,
                 route_finish_factor,
+                route_cruise_speed,
+                route_approach_length,
                 mode,
                 stable_contact_mu,
                 delay_periods,
