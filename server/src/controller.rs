@@ -1490,15 +1490,20 @@ mod tests {
         assert!(c.in_flight.is_empty());
     }
 
+    /// A route from the origin, facing +x, to a goal 45° to the left and
+    /// 1.5 m away, at 0.2 m/s: an arc of 0.6 m radius (about 0.57 m
+    /// long), then a line of about 0.99 m. Also the arc's length.
+    fn left45_route() -> (BoxPath, f64) {
+        let goal = [1.5 * FRAC_PI_4.cos(), 1.5 * FRAC_PI_4.sin()];
+        let points = freepush_config::path::route([0.0; 3], goal, 0.6).unwrap();
+        let path = BoxPath::new(points, None, 0.2, PathFinish::Stop).unwrap();
+        let arc = 0.6 * path.heading_at(path.length());
+        (path, arc)
+    }
+
     #[test]
     fn a_route_is_straight_on_its_line_and_not_on_its_arc() {
-        // A route to a goal 45° to the left, 1.5 m away: an arc of 0.6 m
-        // radius (about 0.57 m long), then a line of about 0.99 m.
-        let start = [0.0, 0.0, 0.0];
-        let goal = [1.5 * FRAC_PI_4.cos(), 1.5 * FRAC_PI_4.sin()];
-        let points = freepush_config::path::route(start, goal, 0.6).unwrap();
-        let path = BoxPath::new(points, None, 0.2, PathFinish::Stop).unwrap();
-        let arc = 0.6 * (path.heading_at(path.length()) - start[2]);
+        let (path, arc) = left45_route();
         assert!((0.5..0.65).contains(&arc), "{arc}");
         for s in [0.1, 0.3, arc - 0.15] {
             assert!(!straight_at(&path, s), "on the arc at {s}");
@@ -1550,12 +1555,7 @@ mod tests {
 
     #[test]
     fn a_route_cruises_on_its_line_and_slows_on_its_arc_and_its_approach() {
-        // The route of the test above: arc of about 0.57 m, then a line.
-        let start = [0.0, 0.0, 0.0];
-        let goal = [1.5 * FRAC_PI_4.cos(), 1.5 * FRAC_PI_4.sin()];
-        let points = freepush_config::path::route(start, goal, 0.6).unwrap();
-        let path = BoxPath::new(points, None, 0.2, PathFinish::Stop).unwrap();
-        let arc = 0.6 * (path.heading_at(path.length()) - start[2]);
+        let (path, arc) = left45_route();
         let profile = SpeedProfile::route(&path, 0.3, 0.5);
         let step = |s: f64| (profile.advance(&path, s, 0.1) - s) / 0.1;
         for s in [0.05, 0.3, arc - 0.15] {
