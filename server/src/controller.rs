@@ -26,11 +26,12 @@
 //! ([`freepush_config::path::route`]) and every step tracks it as a path,
 //! its reference running at the route's speed on the turn and over the
 //! approach to the goal and at the cruise speed on the straight between
-//! (`SpeedProfile`), so the box arrives in a time set by the route; under the terminal cost alone
-//! the plan arrives at the end of its receding horizon and the box creeps
-//! in (BENCHMARKS.md section 4). A box that stalls under the terminal cost
-//! once its route has ended beside the goal gets a new route from where it
-//! stopped, which loops round to the goal ([`MAX_REROUTES`]).
+//! (`SpeedProfile`), so the box arrives in a time set by the route; under
+//! the terminal cost alone the plan arrives at the end of its receding
+//! horizon and the box creeps in (BENCHMARKS.md section 4). A box that
+//! stalls under the terminal cost once its route has ended beside the goal
+//! gets a new route from where it stopped, which loops round to the goal
+//! ([`MAX_REROUTES`]).
 //!
 //! With online friction adaptation ([`crate::config::AdaptationSettings`],
 //! off by default) every measured state also goes to a

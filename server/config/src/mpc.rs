@@ -187,7 +187,7 @@ pub struct MpcSettings {
     /// still arrived within 0.03 m, with median time ratios 2.18–2.40
     /// against 2.46–2.61 and one new route against four or five; warm
     /// steps cost about 1 ms more (BENCHMARKS.md section 4, "Faster on the
-    /// straight"). Range (0, robot.v_max].
+    /// straight"). Range [0.001, robot.v_max].
     pub route_cruise_speed: Option<f64>,
     /// Pose goals with a route: over its last this many metres the box is
     /// brought in at `route_speed` instead of `route_cruise_speed`, so its
