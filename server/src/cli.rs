@@ -231,6 +231,9 @@ pub struct ScenarioReport {
     /// Longest observation-to-command time of any step, ms (what the
     /// service reports as `server_time_us`, less transport).
     pub max_server_time_ms: f64,
+    /// Pose goals: the goal's bearing from the box's start heading,
+    /// degrees, left positive (null for paths).
+    pub bearing_deg: Option<f64>,
     /// Path scenarios: RMSE of the true box's lateral error to the path
     /// over the run, m (null for pose goals).
     pub lateral_rmse_m: Option<f64>,
@@ -340,6 +343,86 @@ pub struct BenchReport {
     pub hessian: crate::HessianStrategy,
     /// The first seed of the realistic rows' draws ([`Row::seed`]).
     pub seed: u64,
+    /// Per plant, rows and mode: the figures of its pose goals within
+    /// [`SUMMARY_BEARING_DEG`] of the box's heading.
+    pub summaries: Vec<RowSummary>,
+}
+
+/// Pose goals up to this far off the box's heading, degrees, make a
+/// [`RowSummary`] (issue 8's bar is on them; sideways and behind goals
+/// need a loop and have a bar of their own).
+pub const SUMMARY_BEARING_DEG: f64 = 60.0;
+
+/// One plant, rows and mode of a bench run, over its pose goals within
+/// [`SUMMARY_BEARING_DEG`].
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct RowSummary {
+    pub plant: String,
+    pub rows: String,
+    pub mode: String,
+    /// Pose goals within the bearing.
+    pub scenarios: usize,
+    pub reached: usize,
+    /// Median and largest time ratio of those reached (null if none was).
+    pub median_time_ratio: Option<f64>,
+    pub max_time_ratio: Option<f64>,
+    /// New routes over those goals.
+    pub reroutes: usize,
+    /// Longest observation-to-command time of any of their steps, ms.
+    pub max_server_time_ms: f64,
+}
+
+/// The [`RowSummary`] of each plant, rows and mode of `reports`, in the
+/// order they first appear; one with no pose goal within the bearing
+/// makes none.
+pub fn summaries(reports: &[ScenarioReport]) -> Vec<RowSummary> {
+    let mut out: Vec<(RowSummary, Vec<f64>)> = Vec::new();
+    let within = |r: &&ScenarioReport| {
+        r.bearing_deg
+            .is_some_and(|b| b.abs() <= SUMMARY_BEARING_DEG + 1e-6)
+    };
+    for r in reports.iter().filter(within) {
+        let at = out
+            .iter()
+            .position(|(s, _)| (&s.plant, &s.rows, &s.mode) == (&r.plant, &r.rows, &r.mode));
+        let (summary, ratios) = match at {
+            Some(i) => &mut out[i],
+            None => {
+                out.push((
+                    RowSummary {
+                        plant: r.plant.clone(),
+                        rows: r.rows.clone(),
+                        mode: r.mode.clone(),
+                        scenarios: 0,
+                        reached: 0,
+                        median_time_ratio: None,
+                        max_time_ratio: None,
+                        reroutes: 0,
+                        max_server_time_ms: 0.0,
+                    },
+                    Vec::new(),
+                ));
+                out.last_mut().expect("just pushed")
+            }
+        };
+        summary.scenarios += 1;
+        summary.reroutes += r.reroutes;
+        summary.max_server_time_ms = summary.max_server_time_ms.max(r.max_server_time_ms);
+        if r.reached {
+            summary.reached += 1;
+            ratios.push(r.time_ratio);
+        }
+    }
+    out.into_iter()
+        .map(|(mut summary, mut ratios)| {
+            ratios.sort_by(f64::total_cmp);
+            let n = ratios.len();
+            summary.median_time_ratio =
+                (n > 0).then(|| 0.5 * (ratios[(n - 1) / 2] + ratios[n / 2]));
+            summary.max_time_ratio = ratios.last().copied();
+            summary
+        })
+        .collect()
 }
 
 /// One [`Controller::seed_templates`] of `bench`: templates kept, and the
@@ -369,6 +452,7 @@ pub fn report_of(
     row: &Row,
     mode: MpcMode,
     distance: f64,
+    bearing_deg: Option<f64>,
     v_max: f64,
     plant_mu: f64,
 ) -> ScenarioReport {
@@ -380,6 +464,7 @@ pub fn report_of(
     }
     let lateral = out.lateral_error();
     ScenarioReport {
+        bearing_deg,
         lateral_rmse_m: lateral.map(|l| l.0),
         lateral_max_m: lateral.map(|l| l.1),
         name: out.name.clone(),
@@ -624,6 +709,7 @@ pub fn bench(
                     row,
                     mode,
                     scenario.distance(&model),
+                    scenario.bearing_deg(&model),
                     config.robot.v_max,
                     row.plant_mu(&config, index),
                 );
@@ -638,6 +724,7 @@ pub fn bench(
         }
     }
     let median = |l: &Latencies| (l.count() > 0).then(|| l.quantile_ms(0.5));
+    let row_summaries = summaries(&reports);
     let report = BenchReport {
         cold_solve_ms: cold.quantile_ms(0.5),
         cold_rollout_ms: median(&cold_rollout),
@@ -647,6 +734,7 @@ pub fn bench(
         horizon: config.mpc.horizon,
         hessian: config.mpc.hessian,
         seed: rows.first().map_or(0, |r| r.seed),
+        summaries: row_summaries,
     };
     if json {
         return print_json(&report);
@@ -714,6 +802,24 @@ pub fn bench(
         part(report.cold_rollout_ms, cold_rollout.count()),
         part(report.cold_template_ms, cold_template.count()),
     );
+    if !report.summaries.is_empty() {
+        println!("pose goals within {SUMMARY_BEARING_DEG}° of the box's heading:");
+    }
+    for s in &report.summaries {
+        let ratio = |r: Option<f64>| r.map_or("-".to_string(), |r| format!("{r:.2}"));
+        println!(
+            "  {} {} {}: {}/{} reached, time ratio median {} max {}, {} new routes, longest step {:.1} ms",
+            s.plant,
+            s.rows,
+            s.mode,
+            s.reached,
+            s.scenarios,
+            ratio(s.median_time_ratio),
+            ratio(s.max_time_ratio),
+            s.reroutes,
+            s.max_server_time_ms
+        );
+    }
     Ok(())
 }
 
@@ -765,6 +871,7 @@ pub fn demo(config: Config, row: &Row, scenario: &str) -> Result<bool, CliError>
         row,
         config.mpc.mode,
         scenario.distance(&config.model()),
+        scenario.bearing_deg(&config.model()),
         config.robot.v_max,
         row.plant_mu(&config, 0),
     );

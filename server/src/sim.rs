@@ -70,6 +70,17 @@ impl Scenario {
         }
     }
 
+    /// A pose goal's bearing from the box's start heading, degrees (left
+    /// positive); `None` for a path.
+    pub fn bearing_deg(&self, model: &Model) -> Option<f64> {
+        if self.path.is_some() {
+            return None;
+        }
+        let p = model.object_pose(&self.start);
+        let b = (self.goal[1] - p[1]).atan2(self.goal[0] - p[0]) - p[2];
+        Some(freepush_model::contact::wrap_angle(b).to_degrees())
+    }
+
     /// Distance the object has to go, m: the path's length, or the
     /// straight line from its start to the goal.
     pub fn distance(&self, model: &Model) -> f64 {

@@ -154,6 +154,52 @@ fn bench_json_reports_every_field() {
 }
 
 #[test]
+fn bench_summarises_each_row_set_over_the_pose_goals_within_60_degrees() {
+    // A straight goal counts; one 90° beside the box does not.
+    let v = bench_straight(&["--scenario", "sideways_0.6m_left"]);
+    let scenarios = v["scenarios"].as_array().unwrap();
+    let bearings: Vec<f64> = scenarios
+        .iter()
+        .map(|s| s["bearing_deg"].as_f64().unwrap())
+        .collect();
+    assert!(
+        bearings[0].abs() < 1e-9 && (bearings[1] - 90.0).abs() < 1e-9,
+        "{bearings:?}"
+    );
+    let straight = &scenarios[0];
+    let summaries = v["summaries"].as_array().unwrap();
+    assert_eq!(summaries.len(), 1, "{summaries:?}");
+    let s = &summaries[0];
+    assert_eq!(
+        (&s["plant"], &s["rows"], &s["mode"]),
+        (&"model".into(), &"nominal".into(), &"free".into())
+    );
+    assert_eq!((&s["scenarios"], &s["reached"]), (&1.into(), &1.into()));
+    assert_eq!(s["median_time_ratio"], straight["time_ratio"]);
+    assert_eq!(s["max_time_ratio"], straight["time_ratio"]);
+    assert_eq!(s["reroutes"], straight["reroutes"]);
+    assert_eq!(s["max_server_time_ms"], straight["max_server_time_ms"]);
+    // The table says the same in a line of its own.
+    let out = run(
+        &[
+            "bench",
+            "--scenario",
+            "straight_1.5m",
+            "--plant",
+            "model",
+            "--rows",
+            "nominal",
+        ],
+        "",
+    );
+    let table = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        table.contains("model nominal free: 1/1 reached, time ratio median"),
+        "{table}"
+    );
+}
+
+#[test]
 fn bench_trace_has_one_line_per_step_that_agrees_with_the_report() {
     let dir = std::env::temp_dir().join(format!("freepush-trace-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
