@@ -808,7 +808,7 @@ pub fn bench(
     for s in &report.summaries {
         let ratio = |r: Option<f64>| r.map_or("-".to_string(), |r| format!("{r:.2}"));
         println!(
-            "  {} {} {}: {}/{} reached, time ratio median {} max {}, {} new routes, longest step {:.1} ms",
+            "  {} {} {}: {}/{} reached, time ratio median {} max {}, new routes {}, longest step {:.1} ms",
             s.plant,
             s.rows,
             s.mode,
