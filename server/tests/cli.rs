@@ -113,19 +113,20 @@ fn bad_input_is_one_line_naming_the_field_with_exit_code_2() {
     }
 }
 
-/// `bench --json` of straight_1.5m on the model plant's nominal row, with
-/// `extra` arguments.
+/// `bench` arguments for straight_1.5m on the model plant's nominal row.
+const STRAIGHT: [&str; 6] = [
+    "--scenario",
+    "straight_1.5m",
+    "--plant",
+    "model",
+    "--rows",
+    "nominal",
+];
+
+/// `bench --json` of [`STRAIGHT`], with `extra` arguments.
 fn bench_straight(extra: &[&str]) -> serde_json::Value {
-    let mut args = vec![
-        "bench",
-        "--json",
-        "--scenario",
-        "straight_1.5m",
-        "--plant",
-        "model",
-        "--rows",
-        "nominal",
-    ];
+    let mut args = vec!["bench", "--json"];
+    args.extend_from_slice(&STRAIGHT);
     args.extend_from_slice(extra);
     json(&run(&args, ""))
 }
@@ -180,18 +181,9 @@ fn bench_summarises_each_row_set_over_the_pose_goals_within_60_degrees() {
     assert_eq!(s["reroutes"], straight["reroutes"]);
     assert_eq!(s["max_server_time_ms"], straight["max_server_time_ms"]);
     // The table says the same in a line of its own.
-    let out = run(
-        &[
-            "bench",
-            "--scenario",
-            "straight_1.5m",
-            "--plant",
-            "model",
-            "--rows",
-            "nominal",
-        ],
-        "",
-    );
+    let mut args = vec!["bench"];
+    args.extend_from_slice(&STRAIGHT);
+    let out = run(&args, "");
     let table = String::from_utf8_lossy(&out.stdout);
     assert!(
         table.contains("model nominal free: 1/1 reached, time ratio median"),
