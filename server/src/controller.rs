@@ -813,20 +813,17 @@ impl Controller {
         let run_through = path.finish() == PathFinish::Stop;
         let end = path.end_goal();
         let length = path.length();
-        // The reference at arc length s: on the path, or past its end.
+        // The reference at arc length s, `straight` there: on the path, or
+        // past its end.
         let contact_weight = self.config.mpc.contact_angle_weight;
-        let reference = |s: f64| -> Reference {
+        let reference = |s: f64, straight: bool| -> Reference {
             if s <= length {
                 Reference {
                     point: path.point_at(s),
                     heading: path.heading_at(s),
                     lateral_weight: weight,
                     lag_weight,
-                    contact_weight: if straight_at(path, s) {
-                        contact_weight
-                    } else {
-                        0.0
-                    },
+                    contact_weight: if straight { contact_weight } else { 0.0 },
                 }
             } else if run_through {
                 let (sin, cos) = end[2].sin_cos();
@@ -867,15 +864,22 @@ impl Controller {
             ),
             None => SpeedProfile::constant(path),
         };
+        // Whether the path is straight is judged once per reference: its
+        // contact weight and the speed on to the next one both need it.
         let mut s = status.progress;
+        let mut straight = straight_at(path, s);
+        let advance = |s: &mut f64, straight: &mut bool| {
+            *s += profile.speed_at(*s, *straight) * dt;
+            *straight = straight_at(path, *s);
+        };
         for _ in 0..delay {
-            s = profile.advance(path, s, dt);
+            advance(&mut s, &mut straight);
         }
         let refs = self.solver.problem_mut().references_mut();
         for r in refs.iter_mut() {
             // The plan starts `delay_periods` after the measured box.
-            s = profile.advance(path, s, dt);
-            *r = reference(s);
+            advance(&mut s, &mut straight);
+            *r = reference(s, straight);
             if s > finish_from {
                 r.lateral_weight *= finish_factor;
                 r.lag_weight *= finish_factor;
@@ -1232,17 +1236,14 @@ impl SpeedProfile {
         }
     }
 
-    fn speed_at(&self, path: &BoxPath, s: f64) -> f64 {
-        if s < self.approach_from && straight_at(path, s) {
+    /// The reference's speed at arc length `s`, where the path is
+    /// `straight` or not ([`straight_at`]).
+    fn speed_at(&self, s: f64, straight: bool) -> f64 {
+        if straight && s < self.approach_from {
             self.cruise
         } else {
             self.speed
         }
-    }
-
-    /// The reference one period of `dt` after arc length `s`.
-    fn advance(&self, path: &BoxPath, s: f64, dt: f64) -> f64 {
-        s + self.speed_at(path, s) * dt
     }
 }
 
@@ -1558,7 +1559,7 @@ mod tests {
     fn a_route_cruises_on_its_line_and_slows_on_its_arc_and_its_approach() {
         let (path, arc) = left45_route();
         let profile = SpeedProfile::route(&path, 0.3, 0.5);
-        let step = |s: f64| (profile.advance(&path, s, 0.1) - s) / 0.1;
+        let step = |s: f64| profile.speed_at(s, straight_at(&path, s));
         for s in [0.05, 0.3, arc - 0.15] {
             assert!((step(s) - 0.2).abs() < 1e-12, "on the arc at {s}");
         }
@@ -1571,7 +1572,8 @@ mod tests {
         // A path keeps its own speed everywhere.
         let constant = SpeedProfile::constant(&path);
         for s in [0.05, arc + 0.15, path.length()] {
-            assert!((constant.advance(&path, s, 0.1) - s - 0.02).abs() < 1e-12);
+            let speed = constant.speed_at(s, straight_at(&path, s));
+            assert!((speed * 0.1 - 0.02).abs() < 1e-12);
         }
     }
 

@@ -110,12 +110,20 @@ impl Key {
     }
 }
 
+/// One kept template.
+#[derive(Debug)]
+struct Entry {
+    key: Key,
+    solution: Solution,
+    /// Seeded ([`Templates::insert_seed`]): kept when the templates are full.
+    seeded: bool,
+}
+
 /// The templates of one controller (one OCP configuration).
 #[derive(Debug)]
 pub struct Templates {
-    /// Oldest first; the flag marks a seeded one
-    /// ([`Templates::insert_seed`]).
-    entries: std::collections::VecDeque<(Key, Solution, bool)>,
+    /// Oldest first.
+    entries: std::collections::VecDeque<Entry>,
     /// Buffers for the templates still to come: all [`CAPACITY`] are
     /// allocated and written at the first insert, and a kept template is
     /// copied into one, so that filling the templates over the minutes adds
@@ -180,17 +188,21 @@ impl Templates {
         let replaced = match self.nearest(&key, SAME) {
             Some(i) => self.entries.remove(i),
             None if self.entries.len() >= CAPACITY => {
-                let oldest = self.entries.iter().position(|e| !e.2).unwrap_or(0);
+                let oldest = self.entries.iter().position(|e| !e.seeded).unwrap_or(0);
                 self.entries.remove(oldest)
             }
             None => None,
         };
         let mut slot = replaced
-            .map(|(_, s, _)| s)
+            .map(|e| e.solution)
             .or_else(|| self.spare.pop())
             .unwrap_or_default();
         slot.clone_from(solution);
-        self.entries.push_back((key, slot, seeded));
+        self.entries.push_back(Entry {
+            key,
+            solution: slot,
+            seeded,
+        });
     }
 
     /// Templates kept.
@@ -214,7 +226,7 @@ impl Templates {
         self.entries
             .iter()
             .enumerate()
-            .filter_map(|(i, (k, _, _))| key.distance(k).map(|d| (i, d)))
+            .filter_map(|(i, e)| key.distance(&e.key).map(|d| (i, d)))
             .filter(|&(_, d)| d <= within)
             .min_by(|a, b| a.1.total_cmp(&b.1))
             .map(|(i, _)| i)
@@ -226,9 +238,9 @@ impl Templates {
         let Some(i) = self.nearest(key, 1.0) else {
             return false;
         };
-        let (from, solution, _) = &self.entries[i];
-        out.clone_from(solution);
-        move_solution(out, from.pose, key.pose, horizon);
+        let entry = &self.entries[i];
+        out.clone_from(&entry.solution);
+        move_solution(out, entry.key.pose, key.pose, horizon);
         true
     }
 }
@@ -348,7 +360,7 @@ mod tests {
         // Full: the later ones went round the two unseeded places, and
         // every seed is still there.
         assert_eq!(t.len(), CAPACITY);
-        assert_eq!(t.entries.iter().filter(|e| e.2).count(), seeds);
+        assert_eq!(t.entries.iter().filter(|e| e.seeded).count(), seeds);
         assert!(t.nearest(&key(seeds + 4), 0.01).is_some());
         assert!(t.nearest(&key(seeds + 3), 0.01).is_some());
         assert!(t.nearest(&key(seeds + 2), 0.01).is_none());
@@ -356,7 +368,7 @@ mod tests {
         // A template very close to a seed replaces it.
         let near = Key::new(false, &state([0.0, 0.0, 0.0], 0.0), [1.02, 0.0, 0.0]).unwrap();
         t.insert(near, &Solution::default());
-        assert_eq!(t.entries.iter().filter(|e| e.2).count(), seeds - 1);
+        assert_eq!(t.entries.iter().filter(|e| e.seeded).count(), seeds - 1);
     }
 
     #[test]
@@ -415,18 +427,18 @@ mod tests {
         };
         t.insert(key(0), &solution(0.0));
         assert_eq!(t.counts(), (1, CAPACITY));
-        let first = t.entries[0].1.x.as_ptr();
+        let first = t.entries[0].solution.x.as_ptr();
         for i in 1..CAPACITY + 3 {
             t.insert(key(i), &solution(i as f64));
         }
         // Full, the oldest went first, and no buffer was added: the
         // first one now holds a later template.
         assert_eq!(t.counts(), (CAPACITY, CAPACITY));
-        assert_eq!(t.entries.front().unwrap().1.x[0], 3.0);
-        let newest = &t.entries.back().unwrap().1;
+        assert_eq!(t.entries.front().unwrap().solution.x[0], 3.0);
+        let newest = &t.entries.back().unwrap().solution;
         assert_eq!(newest.x, vec![(CAPACITY + 2) as f64; 6]);
         assert_eq!(newest.lambda, vec![-((CAPACITY + 2) as f64); 4]);
-        assert!(t.entries.iter().any(|(_, s, _)| s.x.as_ptr() == first));
+        assert!(t.entries.iter().any(|e| e.solution.x.as_ptr() == first));
         // Off frees them.
         t.set_enabled(false);
         assert_eq!(t.counts(), (0, 0));

@@ -79,9 +79,9 @@ pub struct ServeArgs {
     pub log_format: LogFormat,
     /// Do not seed each worker's cold-start templates for the default
     /// configuration at start-up (1–2 s of solves per worker on an idle
-    /// 2-core machine, before the server answers; a session's first step from rest then starts
-    /// from a rollout until a cold start of its own configuration has
-    /// converged).
+    /// 2-core machine, before the server answers; a session's first step
+    /// from rest then starts from a rollout until a cold start of its own
+    /// configuration has converged).
     #[arg(long, env = "FREEPUSH_NO_SEED_TEMPLATES")]
     pub no_seed_templates: bool,
 }
