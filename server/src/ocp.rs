@@ -37,7 +37,9 @@
 use std::collections::BTreeMap;
 
 use freepush_ipopt::Problem;
-use freepush_model::sens::{pose_function_derivatives, pose_function_gradient, NZ, POSE_INPUTS};
+use freepush_model::sens::{
+    pose_function_derivatives, pose_function_gradient, StepTape, NZ, POSE_INPUTS,
+};
 use freepush_model::state::ix;
 use freepush_model::{Control, Model, State, NU, NX};
 use num_dual::Dual2SVec64;
@@ -147,6 +149,9 @@ pub struct PushProblem {
     hess_pose: Vec<[[usize; 5]; 5]>,
     hess_nnz: usize,
     hess_structure: Vec<(usize, usize)>,
+    /// Each interval's forward sweep of its last Jacobian, which its
+    /// Hessian at the same point reuses.
+    tapes: Vec<StepTape>,
 }
 
 /// Variable index of the reduced input `a` (0..9) of interval `k`, if it
@@ -232,6 +237,7 @@ impl PushProblem {
             hess_pose: Vec::new(),
             hess_nnz: 0,
             hess_structure: Vec::new(),
+            tapes: vec![StepTape::default(); n],
         };
         p.set_initial_state([0.0; NX]);
         p.jac_nnz = p.jacobian_structure().len();
@@ -266,6 +272,7 @@ impl PushProblem {
                 ..self.model.object
             };
             self.model = Model::new(self.model.robot, object);
+            self.tapes.iter_mut().for_each(StepTape::clear);
         }
     }
 
@@ -669,16 +676,18 @@ impl Problem for PushProblem {
     fn jacobian_values(&mut self, w: &[f64], _new_x: bool, values: &mut [f64]) -> bool {
         debug_assert_eq!(values.len(), self.jac_nnz);
         let mut idx = 0;
+        let mut tapes = std::mem::take(&mut self.tapes);
         let this = &*self;
         this.visit_jacobian(
             &mut |k| {
                 let mut jac = this
                     .model
-                    .step_jacobian(
+                    .step_jacobian_taped(
                         &this.state(w, k),
                         &this.control(w, k),
                         this.dt,
                         this.substeps,
+                        &mut tapes[k],
                     )
                     .jac;
                 if this.stable {
@@ -696,6 +705,7 @@ impl Problem for PushProblem {
                 idx += 1;
             },
         );
+        self.tapes = tapes;
         values.iter().all(|v| v.is_finite())
     }
 
@@ -727,7 +737,9 @@ impl Problem for PushProblem {
                 // The held contact rows are linear: no curvature.
                 l[ix::PHI..].fill(0.0);
             }
-            let mut h = self.model.step_hessian(&x, &u, self.dt, self.substeps, &l);
+            let mut h =
+                self.model
+                    .step_hessian_taped(&x, &u, self.dt, self.substeps, &l, &self.tapes[k]);
             if self.min_push_force.is_some() {
                 let mu = lambda[NX * n + k];
                 if mu != 0.0 {
@@ -925,6 +937,15 @@ mod tests {
         );
         let mut values = vec![0.0; structure.len()];
         assert!(p.hessian_values(&w, true, sigma, &lambda, true, &mut values));
+        // After a Jacobian at the same point the Hessian reuses its forward
+        // sweeps, and after one elsewhere it must not: the same values.
+        let mut jac = vec![0.0; p.jac_nnz];
+        for at in [w.clone(), w.iter().map(|v| v + 1e-3).collect()] {
+            assert!(p.jacobian_values(&at, true, &mut jac));
+            let mut again = vec![0.0; structure.len()];
+            assert!(p.hessian_values(&w, true, sigma, &lambda, true, &mut again));
+            assert_eq!(values, again);
+        }
         let mut dense = vec![vec![0.0; n]; n];
         for (&(r, c), v) in structure.iter().zip(&values) {
             dense[r][c] += v;

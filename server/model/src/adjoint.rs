@@ -46,9 +46,11 @@ impl Model {
         let b1 = a * st + vw * ct + xi * src1 - pw2 * rc1 + tpd * sp;
         // Corners: offsets, velocities, forces.
         const SIGNS: [(f64, f64); 4] = [(1.0, 1.0), (1.0, -1.0), (-1.0, 1.0), (-1.0, -1.0)];
-        let mut corner = [[z; 8]; 4]; // cx, cy, vx, vy, fx, fy, tanh x, tanh y
-        let (mut w0, mut w1, mut w2) = (z, z, z);
-        for (c, &(sx, sy)) in corner.iter_mut().zip(SIGNS.iter()) {
+        // Built in place: a zero-filled array of duals first was a memset
+        // of 2.5 kB a call, 2.7 % of a closed-loop run's instructions.
+        let corner: [[T; 8]; 4] = std::array::from_fn(|i| {
+            // cx, cy, vx, vy, fx, fy, tanh x, tanh y
+            let (sx, sy) = SIGNS[i];
             let (hx, hy) = (sx * hw, sy * hl);
             let cx = cp * hx - sp * hy;
             let cy = sp * hx + cp * hy;
@@ -63,10 +65,13 @@ impl Model {
                     (vx * inv, vy * inv)
                 }
             };
+            [cx, cy, vx, vy, fx, fy, tx, ty]
+        });
+        let (mut w0, mut w1, mut w2) = (z, z, z);
+        for &[cx, cy, _, _, fx, fy, _, _] in &corner {
             w0 += fx;
             w1 += fy;
             w2 += cx * fy - cy * fx;
-            *c = [cx, cy, vx, vy, fx, fy, tx, ty];
         }
         let g0 = w0 - b0 * m;
         let g1 = w1 - b1 * m;
@@ -199,27 +204,39 @@ impl Model {
     ) -> ([T; NX], [T; NU]) {
         let steps = substeps.max(1);
         let h = dt / steps as f64;
-        // Forward sweep, keeping every substep's start (the end state itself
-        // is not needed).
-        let mut starts = Vec::with_capacity(steps);
-        starts.push(*x);
-        for i in 1..steps {
-            let next = self.rk4(&starts[i - 1], u, h, 1);
-            starts.push(next);
+        // Forward sweep: every substep's stage points (the end state itself
+        // is not needed, nor the last stage's derivative).
+        let mut stages = Vec::with_capacity(steps);
+        let mut x0 = *x;
+        for i in 0..steps {
+            if i > 0 {
+                x0 = self.rk4(&x0, u, h, 1);
+            }
+            let k1 = self.derivative(&x0, u);
+            let x2 = axpy(&x0, h / 2.0, &k1);
+            let k2 = self.derivative(&x2, u);
+            let x3 = axpy(&x0, h / 2.0, &k2);
+            let k3 = self.derivative(&x3, u);
+            stages.push([x0, x2, x3, axpy(&x0, h, &k3)]);
         }
-        let axpy = |x: &[T; NX], c: f64, k: &[T; NX]| -> [T; NX] {
-            std::array::from_fn(|i| x[i] + k[i] * c)
-        };
+        self.rk4_vjp_stages(&stages, u, dt, lambda)
+    }
+
+    /// The reverse sweep of [`Model::rk4_vjp`] from the stage points of the
+    /// forward sweep, one `[x, x + h/2 k₁, x + h/2 k₂, x + h k₃]` per
+    /// substep in order ([`Model::rk4_recording`]); `dt` the whole
+    /// interval.
+    pub fn rk4_vjp_stages<T: Scalar>(
+        &self,
+        stages: &[[[T; NX]; 4]],
+        u: &[T; NU],
+        dt: f64,
+        lambda: &[T; NX],
+    ) -> ([T; NX], [T; NU]) {
+        let h = dt / stages.len().max(1) as f64;
         let mut x_b = *lambda;
         let mut u_b = [T::zero(); NU];
-        for x0 in starts.iter().rev() {
-            // Stage inputs of this substep.
-            let k1 = self.derivative(x0, u);
-            let x2 = axpy(x0, h / 2.0, &k1);
-            let k2 = self.derivative(&x2, u);
-            let x3 = axpy(x0, h / 2.0, &k2);
-            let k3 = self.derivative(&x3, u);
-            let x4 = axpy(x0, h, &k3);
+        for [x0, x2, x3, x4] in stages.iter().rev() {
             let scale = |c: f64| -> [T; NX] { std::array::from_fn(|i| x_b[i] * c) };
             let (mut k1_b, mut k2_b, mut k3_b) = (scale(h / 6.0), scale(h / 3.0), scale(h / 3.0));
             let k4_b = scale(h / 6.0);
@@ -233,15 +250,15 @@ impl Model {
                 u_b[1] += ub[1];
                 xb
             };
-            let x4_b = stage(&x4, &k4_b, &mut acc);
+            let x4_b = stage(x4, &k4_b, &mut acc);
             for i in 0..NX {
                 k3_b[i] += x4_b[i] * h;
             }
-            let x3_b = stage(&x3, &k3_b, &mut acc);
+            let x3_b = stage(x3, &k3_b, &mut acc);
             for i in 0..NX {
                 k2_b[i] += x3_b[i] * (h / 2.0);
             }
-            let x2_b = stage(&x2, &k2_b, &mut acc);
+            let x2_b = stage(x2, &k2_b, &mut acc);
             for i in 0..NX {
                 k1_b[i] += x2_b[i] * (h / 2.0);
             }
@@ -250,4 +267,8 @@ impl Model {
         }
         (x_b, u_b)
     }
+}
+
+fn axpy<T: Scalar>(x: &[T; NX], c: f64, k: &[T; NX]) -> [T; NX] {
+    std::array::from_fn(|i| x[i] + k[i] * c)
 }

@@ -17,13 +17,31 @@ pub const SIMULATE_TOLERANCE: f64 = 1e-12;
 impl Model {
     /// `substeps` classical RK4 steps over `dt` with `u` held constant.
     pub fn rk4<T: Scalar>(&self, x: &[T; NX], u: &[T; NU], dt: f64, substeps: usize) -> [T; NX] {
+        self.rk4_recording(x, u, dt, substeps, |_| {})
+    }
+
+    /// [`Model::rk4`], handing `record` each substep's stage points
+    /// `[x, x + h/2 k₁, x + h/2 k₂, x + h k₃]` in order: what the reverse
+    /// sweep of the step ([`Model::rk4_vjp_stages`]) needs.
+    pub fn rk4_recording<T: Scalar>(
+        &self,
+        x: &[T; NX],
+        u: &[T; NU],
+        dt: f64,
+        substeps: usize,
+        mut record: impl FnMut(&[[T; NX]; 4]),
+    ) -> [T; NX] {
         let h = dt / substeps.max(1) as f64;
         let mut x = *x;
         for _ in 0..substeps.max(1) {
             let k1 = self.derivative(&x, u);
-            let k2 = self.derivative(&axpy(&x, h / 2.0, &k1), u);
-            let k3 = self.derivative(&axpy(&x, h / 2.0, &k2), u);
-            let k4 = self.derivative(&axpy(&x, h, &k3), u);
+            let x2 = axpy(&x, h / 2.0, &k1);
+            let k2 = self.derivative(&x2, u);
+            let x3 = axpy(&x, h / 2.0, &k2);
+            let k3 = self.derivative(&x3, u);
+            let x4 = axpy(&x, h, &k3);
+            let k4 = self.derivative(&x4, u);
+            record(&[x, x2, x3, x4]);
             x = std::array::from_fn(|i| x[i] + (k1[i] + (k2[i] + k3[i]) * 2.0 + k4[i]) * (h / 6.0));
         }
         x

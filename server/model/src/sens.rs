@@ -56,6 +56,71 @@ fn hessian_of(d: &Dual2SVec64<NZ>) -> [[f64; NZ]; NZ] {
     h
 }
 
+/// The step Jacobian from the first-order duals of `F(x, u)`.
+fn jacobian_of(out: &[Dual<NZ>; NX]) -> StepJacobian {
+    let mut jac = [[0.0; NX + NU]; NX];
+    for (i, row) in jac.iter_mut().enumerate() {
+        let g = gradient_of(&out[i]);
+        for (k, &col) in REDUCED.iter().enumerate() {
+            row[col] = g[k];
+        }
+    }
+    jac[0][0] = 1.0;
+    jac[1][1] = 1.0;
+    StepJacobian {
+        value: std::array::from_fn(|i| out[i].re),
+        jac,
+    }
+}
+
+/// The Hessian of `λᵀ F` from the adjoint `(x̄, ū)` evaluated in duals.
+fn hessian_from_adjoint(xb: &[Dual<NZ>; NX], ub: &[Dual<NZ>; NU]) -> [[f64; NZ]; NZ] {
+    let mut h = [[0.0; NZ]; NZ];
+    for (a, row) in h.iter_mut().enumerate() {
+        let g = if a < 7 { &xb[a + 2] } else { &ub[a - 7] };
+        *row = gradient_of(g);
+    }
+    h
+}
+
+/// The point a [`StepTape`] was recorded at, to the bit.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+struct TapeKey {
+    x: [u64; NX],
+    u: [u64; NU],
+    dt: u64,
+}
+
+impl TapeKey {
+    fn new(x: &State, u: &Control, dt: f64) -> Self {
+        Self {
+            x: x.map(f64::to_bits),
+            u: u.map(f64::to_bits),
+            dt: dt.to_bits(),
+        }
+    }
+}
+
+/// The forward sweep of one RK4 interval in first-order duals (its stage
+/// points), kept by [`Model::step_jacobian_taped`] so that the Hessian at
+/// the same point ([`Model::step_hessian_taped`]) runs only the reverse
+/// sweep: Ipopt asks for the Jacobian and then the Hessian at every
+/// iterate, and the forward sweep was a fifth of the Hessian's cost.
+#[derive(Debug, Clone, Default)]
+pub struct StepTape {
+    key: Option<TapeKey>,
+    stages: Vec<[[Dual<NZ>; NX]; 4]>,
+}
+
+impl StepTape {
+    /// Forgets the sweep: needed when the model's parameters change, which
+    /// the tape's key does not see.
+    pub fn clear(&mut self) {
+        self.key = None;
+        self.stages.clear();
+    }
+}
+
 /// One RK4 interval `F(x, u)` and its Jacobian with respect to `[x, u]`.
 #[derive(Debug, Clone, Copy)]
 pub struct StepJacobian {
@@ -68,20 +133,24 @@ impl Model {
     /// `F(x, u)` of [`Model::rk4`] with its exact Jacobian.
     pub fn step_jacobian(&self, x: &State, u: &Control, dt: f64, substeps: usize) -> StepJacobian {
         let (xd, ud) = seed(x, u, first);
-        let out = self.rk4(&xd, &ud, dt, substeps);
-        let mut jac = [[0.0; NX + NU]; NX];
-        for (i, row) in jac.iter_mut().enumerate() {
-            let g = gradient_of(&out[i]);
-            for (k, &col) in REDUCED.iter().enumerate() {
-                row[col] = g[k];
-            }
-        }
-        jac[0][0] = 1.0;
-        jac[1][1] = 1.0;
-        StepJacobian {
-            value: std::array::from_fn(|i| out[i].re),
-            jac,
-        }
+        jacobian_of(&self.rk4(&xd, &ud, dt, substeps))
+    }
+
+    /// [`Model::step_jacobian`], keeping its forward sweep in `tape` for a
+    /// [`Model::step_hessian_taped`] at the same point.
+    pub fn step_jacobian_taped(
+        &self,
+        x: &State,
+        u: &Control,
+        dt: f64,
+        substeps: usize,
+        tape: &mut StepTape,
+    ) -> StepJacobian {
+        let (xd, ud) = seed(x, u, first);
+        tape.stages.clear();
+        let out = self.rk4_recording(&xd, &ud, dt, substeps, |s| tape.stages.push(*s));
+        tape.key = Some(TapeKey::new(x, u, dt));
+        jacobian_of(&out)
     }
 
     /// Hessian of `λᵀ F(x, u)` with respect to the reduced inputs, by
@@ -98,12 +167,29 @@ impl Model {
         let (xd, ud) = seed(x, u, first);
         let l = lambda.map(Dual::<NZ>::from);
         let (xb, ub) = self.rk4_vjp(&xd, &ud, dt, substeps, &l);
-        let mut h = [[0.0; NZ]; NZ];
-        for (a, row) in h.iter_mut().enumerate() {
-            let g = if a < 7 { &xb[a + 2] } else { &ub[a - 7] };
-            *row = gradient_of(g);
+        hessian_from_adjoint(&xb, &ub)
+    }
+
+    /// [`Model::step_hessian`], from the forward sweep that `tape` kept
+    /// when it is of this point (`x`, `u` and `dt` the same to the bit; the
+    /// model must not have changed since, see [`StepTape::clear`]); from
+    /// scratch otherwise. The same numbers either way.
+    pub fn step_hessian_taped(
+        &self,
+        x: &State,
+        u: &Control,
+        dt: f64,
+        substeps: usize,
+        lambda: &[f64; NX],
+        tape: &StepTape,
+    ) -> [[f64; NZ]; NZ] {
+        if tape.key != Some(TapeKey::new(x, u, dt)) || tape.stages.len() != substeps.max(1) {
+            return self.step_hessian(x, u, dt, substeps, lambda);
         }
-        h
+        let (_, ud) = seed(x, u, first);
+        let l = lambda.map(Dual::<NZ>::from);
+        let (xb, ub) = self.rk4_vjp_stages(&tape.stages, &ud, dt, &l);
+        hessian_from_adjoint(&xb, &ub)
     }
 
     /// The same Hessian by second-order duals through the step: simpler,

@@ -5,7 +5,7 @@ use rand::rngs::SmallRng;
 use rand::{Rng, SeedableRng};
 
 use crate::params::{FrictionModel, ObjectParams, RobotParams};
-use crate::sens::{pose_function_derivatives, NZ, POSE_INPUTS, REDUCED};
+use crate::sens::{pose_function_derivatives, StepTape, NZ, POSE_INPUTS, REDUCED};
 use crate::state::{Control, State, NU, NX};
 use crate::{dae, Model, Observation};
 
@@ -230,6 +230,56 @@ fn fast_step_hessian_equals_the_second_order_dual_reference() {
                     }
                 }
             }
+        }
+    }
+}
+
+#[test]
+fn a_taped_step_gives_the_same_jacobian_and_hessian_to_the_bit() {
+    let mut rng = SmallRng::seed_from_u64(43);
+    for model in models() {
+        for substeps in [1, 3] {
+            let mut tape = StepTape::default();
+            for _ in 0..20 {
+                let (x, u) = random_state(&mut rng);
+                let lambda: [f64; NX] = std::array::from_fn(|_| rng.random_range(-1.0..1.0));
+                let plain = model.step_jacobian(&x, &u, 0.1, substeps);
+                let taped = model.step_jacobian_taped(&x, &u, 0.1, substeps, &mut tape);
+                assert_eq!(plain.value, taped.value);
+                assert_eq!(plain.jac, taped.jac);
+                let h = model.step_hessian(&x, &u, 0.1, substeps, &lambda);
+                assert_eq!(
+                    h,
+                    model.step_hessian_taped(&x, &u, 0.1, substeps, &lambda, &tape)
+                );
+                // Another point, or another interval, is not answered from
+                // this tape.
+                let (y, v) = random_state(&mut rng);
+                assert_eq!(
+                    model.step_hessian(&y, &v, 0.1, substeps, &lambda),
+                    model.step_hessian_taped(&y, &v, 0.1, substeps, &lambda, &tape)
+                );
+                assert_eq!(
+                    model.step_hessian(&x, &u, 0.05, substeps, &lambda),
+                    model.step_hessian_taped(&x, &u, 0.05, substeps, &lambda, &tape)
+                );
+            }
+            // A cleared tape (the model changed) is not used either.
+            let (x, u) = random_state(&mut rng);
+            let lambda = [0.5; NX];
+            model.step_jacobian_taped(&x, &u, 0.1, substeps, &mut tape);
+            let other = Model::new(
+                model.robot,
+                ObjectParams {
+                    mu: model.object.mu * 1.5,
+                    ..model.object
+                },
+            );
+            tape.clear();
+            assert_eq!(
+                other.step_hessian(&x, &u, 0.1, substeps, &lambda),
+                other.step_hessian_taped(&x, &u, 0.1, substeps, &lambda, &tape)
+            );
         }
     }
 }
