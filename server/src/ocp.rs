@@ -680,16 +680,15 @@ impl Problem for PushProblem {
         let this = &*self;
         this.visit_jacobian(
             &mut |k| {
-                let mut jac = this
-                    .model
-                    .step_jacobian_taped(
-                        &this.state(w, k),
-                        &this.control(w, k),
-                        this.dt,
-                        this.substeps,
-                        &mut tapes[k],
-                    )
-                    .jac;
+                let (x, u) = (this.state(w, k), this.control(w, k));
+                // Only an exact Hessian uses the forward sweeps.
+                let mut jac = if this.exact_hessian {
+                    this.model
+                        .step_jacobian_taped(&x, &u, this.dt, this.substeps, &mut tapes[k])
+                        .jac
+                } else {
+                    this.model.step_jacobian(&x, &u, this.dt, this.substeps).jac
+                };
                 if this.stable {
                     hold_contact_jacobian(&mut jac);
                 }
