@@ -31,7 +31,7 @@
 //! horizon and the box creeps in (BENCHMARKS.md section 4). A box that
 //! stalls under the terminal cost once its route has ended beside the goal
 //! gets a new route from where it stopped, which loops round to the goal
-//! ([`MAX_REROUTES`]).
+//! (at most twice a goal).
 //!
 //! With online friction adaptation ([`crate::config::AdaptationSettings`],
 //! off by default) every measured state also goes to a
@@ -234,7 +234,7 @@ pub struct StepOutput {
     /// second although it is short of it.
     pub stalled: bool,
     /// Whether this step gave its pose goal a new route because the box had
-    /// stalled under the terminal cost ([`MAX_REROUTES`]).
+    /// stalled under the terminal cost (at most twice a goal).
     pub rerouted: bool,
     /// Whether this step had no warm start and began from a template of an
     /// earlier cold start ([`crate::template`]) instead of a rollout.
