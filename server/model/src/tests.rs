@@ -252,7 +252,7 @@ fn a_taped_step_gives_the_same_jacobian_and_hessian_to_the_bit() {
                     h,
                     model.step_hessian_taped(&x, &u, 0.1, substeps, &lambda, &tape)
                 );
-                // Another point, or another interval, is not answered from
+                // Another point, or another interval length, is not answered from
                 // this tape.
                 let (y, v) = random_state(&mut rng);
                 assert_eq!(
