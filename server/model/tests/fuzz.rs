@@ -205,25 +205,27 @@ proptest! {
 }
 
 /// The model a fixed-step RK4 step of `h` seconds resolves, at a node
-/// of its OCP with contact rates up to 1: a given inertia at least a tenth
-/// of the uniform box's (as Simulate requires), the friction's slope
-/// `μ g k h ≤ 1`, a turn of at most half a radian per step (at the turn
-/// rate limit plus a contact rate of 1, accelerating at the limit), a
-/// slide along the face of at most a quarter of the box per step (at 1 m/s), and
-/// `κ h ≤ 10` with `κ = m s² / I`, which sets how fast the relative yaw
-/// runs away when the box barely resists turning.
+/// of its OCP with contact rates up to 1, when the robot's turn rate stays
+/// within `omega` over the steps: a given inertia at least a tenth of the
+/// uniform box's (as Simulate requires), the friction's slope `μ g k h ≤
+/// 1`, a turn of at most half a radian per step (at `omega` plus a contact
+/// rate of 1), a slide along the face of at most a quarter of the box per
+/// step (at 1 m/s), and `κ h ≤ 5` with `κ = m s² / I`, which sets how
+/// fast the relative yaw runs away when the box barely resists turning (at
+/// 10, one case in about 200 000 overflowed: a 5 m robot, φ at 89°,
+/// κ h = 9.97).
 /// Outside this domain RK4 (the OCP's and the model plant's integrator) can
 /// overflow to NaN for accepted settings: that is the explicit method's
 /// step limit, not a bug (the OCP's solver then reports the invalid
 /// number and the controller falls back; Simulate integrates adaptively).
-fn resolved(m: &Model, h: f64) -> bool {
+fn resolved(m: &Model, h: f64, omega: f64) -> bool {
     let o = m.object;
     let uniform = o.mass * (o.depth * o.depth + o.width * o.width) / 12.0;
     let kappa = o.mass * m.s * m.s / o.inertia();
     o.inertia() >= MIN_SIMULATE_INERTIA_FRACTION * uniform
         && o.mu * 9.81 * o.friction_steepness * h <= 1.0
-        && kappa * h <= 10.0
-        && (m.robot.omega_max + m.robot.xi_max * h + 1.0) * h <= 0.5
+        && kappa * h <= 5.0
+        && (omega + 1.0) * h <= 0.5
         && h <= o.width.min(o.depth) / 4.0
 }
 
@@ -257,7 +259,11 @@ proptest! {
         dt in within(0.001, 1.0),
         substeps in 1usize..=20,
     ) {
-        prop_assume!(resolved(&m, dt / substeps as f64));
+        // The control is held over the whole interval: the turn rate runs
+        // up by ξ dt from the node's (once, 18 steps of 1/18 s at ξ = 50
+        // rad/s² reached 50 rad/s and overflowed).
+        let omega = m.robot.omega_max + u[1].abs() * dt;
+        prop_assume!(resolved(&m, dt / substeps as f64, omega));
         let y = m.rk4(&x, &u, dt, substeps);
         prop_assert!(finite(&y), "rk4({x:?}, {u:?}, {dt}, {substeps}) = {y:?} for {m:?}");
     }
@@ -269,7 +275,10 @@ proptest! {
         dt in within(0.001, 1.0),
         substeps in 1usize..=20,
     ) {
-        prop_assume!(resolved(&m, dt / substeps as f64));
+        let h = dt / substeps as f64;
+        // The command is within the turn-rate limit, reached at most at the
+        // acceleration limit.
+        prop_assume!(resolved(&m, h, m.robot.omega_max + m.robot.xi_max * h));
         // A command within the robot's limits, reached with accelerations
         // within them: what a plant applies.
         let (v, omega) = (command.0 * m.robot.v_max, command.1 * m.robot.omega_max);
