@@ -202,23 +202,9 @@ impl Model {
         substeps: usize,
         lambda: &[T; NX],
     ) -> ([T; NX], [T; NU]) {
-        let steps = substeps.max(1);
-        let h = dt / steps as f64;
-        // Forward sweep: every substep's stage points (the end state itself
-        // is not needed, nor the last stage's derivative).
-        let mut stages = Vec::with_capacity(steps);
-        let mut x0 = *x;
-        for i in 0..steps {
-            if i > 0 {
-                x0 = self.rk4(&x0, u, h, 1);
-            }
-            let k1 = self.derivative(&x0, u);
-            let x2 = axpy(&x0, h / 2.0, &k1);
-            let k2 = self.derivative(&x2, u);
-            let x3 = axpy(&x0, h / 2.0, &k2);
-            let k3 = self.derivative(&x3, u);
-            stages.push([x0, x2, x3, axpy(&x0, h, &k3)]);
-        }
+        // Forward sweep: every substep's stage points.
+        let mut stages = Vec::with_capacity(substeps.max(1));
+        self.rk4_recording(x, u, dt, substeps, |s| stages.push(*s));
         self.rk4_vjp_stages(&stages, u, dt, lambda)
     }
 
@@ -267,8 +253,4 @@ impl Model {
         }
         (x_b, u_b)
     }
-}
-
-fn axpy<T: Scalar>(x: &[T; NX], c: f64, k: &[T; NX]) -> [T; NX] {
-    std::array::from_fn(|i| x[i] + k[i] * c)
 }
