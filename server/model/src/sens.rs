@@ -164,10 +164,7 @@ impl Model {
         substeps: usize,
         lambda: &[f64; NX],
     ) -> [[f64; NZ]; NZ] {
-        let (xd, ud) = seed(x, u, first);
-        let l = lambda.map(Dual::<NZ>::from);
-        let (xb, ub) = self.rk4_vjp(&xd, &ud, dt, substeps, &l);
-        hessian_from_adjoint(&xb, &ub)
+        self.step_hessian_taped(x, u, dt, substeps, lambda, &StepTape::default())
     }
 
     /// [`Model::step_hessian`], from the forward sweep that `tape` kept
@@ -183,12 +180,15 @@ impl Model {
         lambda: &[f64; NX],
         tape: &StepTape,
     ) -> [[f64; NZ]; NZ] {
-        if tape.key != Some(TapeKey::new(x, u, dt)) || tape.stages.len() != substeps.max(1) {
-            return self.step_hessian(x, u, dt, substeps, lambda);
-        }
-        let (_, ud) = seed(x, u, first);
+        let (xd, ud) = seed(x, u, first);
         let l = lambda.map(Dual::<NZ>::from);
-        let (xb, ub) = self.rk4_vjp_stages(&tape.stages, &ud, dt, &l);
+        let taped =
+            tape.key == Some(TapeKey::new(x, u, dt)) && tape.stages.len() == substeps.max(1);
+        let (xb, ub) = if taped {
+            self.rk4_vjp_stages(&tape.stages, &ud, dt, &l)
+        } else {
+            self.rk4_vjp(&xd, &ud, dt, substeps, &l)
+        };
         hessian_from_adjoint(&xb, &ub)
     }
 
