@@ -1,9 +1,11 @@
 //! Start-up calibration of admission control's prior: before the server
 //! takes requests, each worker runs a short closed loop of the default
-//! configuration on the model plant, and the median of its warm steps'
-//! time per horizon interval becomes the server's measured step cost
+//! configuration on the model plant, and the mean of its warm steps' time
+//! per horizon interval becomes the server's measured step cost
 //! ([`Pool::interval_cost_ms`]), which prices the sessions not yet measured
-//! ([`super::capacity::prior_demand`]).
+//! ([`super::capacity::prior_demand`]). The mean, not the median: a
+//! session's demand is its step rate times its *mean* step time, and the
+//! measured cost that follows the calibration is a running mean too.
 //!
 //! Without it, robots that arrive together on a fresh server are admitted
 //! on a fixed guess ([`super::capacity::DEFAULT_INTERVAL_COST_MS`]), chosen
@@ -56,14 +58,16 @@ pub async fn calibrate(pool: &Arc<Pool>) -> Option<f64> {
     }
     per_interval.sort_by(f64::total_cmp);
     let median = per_interval[per_interval.len() / 2];
-    pool.set_interval_cost_ms(median);
+    let mean = per_interval.iter().sum::<f64>() / per_interval.len() as f64;
+    pool.set_interval_cost_ms(mean);
     tracing::info!(
-        step_ms_per_interval = median,
+        step_ms_per_interval = mean,
+        median_ms_per_interval = median,
         warm_steps = per_interval.len(),
         took_ms = started.elapsed().as_secs_f64() * 1e3,
         "calibrated the admission prior"
     );
-    Some(median)
+    Some(mean)
 }
 
 /// One worker's closed loop: each warm step's time per interval, ms.
