@@ -445,17 +445,19 @@ fn ms(d: Duration) -> f64 {
     d.as_secs_f64() * 1e3
 }
 
-/// The figures of one run in `mode`; `v_max` and `distance` give the
-/// time ratio.
+/// The figures of one run of `scenario` in `mode` under `config`, whose
+/// model and `robot.v_max` give the scenario's distance, its bearing and
+/// the time ratio.
 pub fn report_of(
     out: &RunOutcome,
     row: &Row,
     mode: MpcMode,
-    distance: f64,
-    bearing_deg: Option<f64>,
-    v_max: f64,
+    scenario: &Scenario,
+    config: &Config,
     plant_mu: f64,
 ) -> ScenarioReport {
+    let model = config.model();
+    let (distance, v_max) = (scenario.distance(&model), config.robot.v_max);
     let mut warm = Latencies::new();
     let mut iters = Counts::default();
     for s in out.steps.iter().skip(1) {
@@ -464,7 +466,7 @@ pub fn report_of(
     }
     let lateral = out.lateral_error();
     ScenarioReport {
-        bearing_deg,
+        bearing_deg: scenario.bearing_deg(&model),
         lateral_rmse_m: lateral.map(|l| l.0),
         lateral_max_m: lateral.map(|l| l.1),
         name: out.name.clone(),
@@ -656,7 +658,6 @@ pub fn bench(
 ) -> Result<(), CliError> {
     let BenchOutput { json, mut trace } = output;
     let scenarios = select_scenarios(&config, names)?;
-    let model = config.model();
     let modes = if modes.is_empty() {
         vec![config.mpc.mode]
     } else {
@@ -708,9 +709,8 @@ pub fn bench(
                     &out,
                     row,
                     mode,
-                    scenario.distance(&model),
-                    scenario.bearing_deg(&model),
-                    config.robot.v_max,
+                    scenario,
+                    &config,
                     row.plant_mu(&config, index),
                 );
                 cold.record_ms(report.cold_solve_ms);
@@ -870,9 +870,8 @@ pub fn demo(config: Config, row: &Row, scenario: &str) -> Result<bool, CliError>
         &out,
         row,
         config.mpc.mode,
-        scenario.distance(&config.model()),
-        scenario.bearing_deg(&config.model()),
-        config.robot.v_max,
+        &scenario,
+        &config,
         row.plant_mu(&config, 0),
     );
     println!(
