@@ -354,10 +354,19 @@ fn ipopt_options(config: &Config) -> Options {
         // well-scaled KKT system, skipping the MC64 permutation/scaling and
         // ordering with plain AMD cut the closed-loop benchmark's CPU time by
         // about a quarter with the same outcomes (BENCHMARKS.md).
+        //
+        // Ipopt's defaults refine every solution of the KKT system at least
+        // once and until its residual ratio is below 1e-10: two back-solves
+        // per iteration here. With `tol` 1e-4 a ratio of 1e-8
+        // is ample, and one back-solve per iteration suffices; refinement
+        // still runs when a solution is worse (BENCHMARKS.md section 6,
+        // "One back-solve per iteration").
         extra: vec![
             ("mumps_permuting_scaling".into(), OptionValue::Int(0)),
             ("mumps_scaling".into(), OptionValue::Int(0)),
             ("mumps_pivot_order".into(), OptionValue::Int(0)),
+            ("min_refinement_steps".into(), OptionValue::Int(0)),
+            ("residual_ratio_max".into(), OptionValue::Num(1e-8)),
         ],
         ..Options::default()
     }
