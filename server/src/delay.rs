@@ -10,7 +10,10 @@
 //! older (ω weighted by a length, so both are speeds), and moves to the
 //! best-scoring `L` only when it explains the window clearly better than
 //! the current one: while commands hardly change, every delay fits alike
-//! and the estimate stays where it is.
+//! and the estimate stays where it is. Until the window has filled, the
+//! scores run over the periods there are (at least [`MIN_SCORED`]), with
+//! the delays that so many periods can tell apart: a delivery's first
+//! seconds, its turn on the spot, are the ones a wrong delay costs most.
 //!
 //! It assumes one observation per control period, as the controller's
 //! prediction does; where periods went by unseen (a service that answered
@@ -24,6 +27,8 @@ use crate::config::MAX_DELAY_PERIODS;
 
 /// Periods of measurements scored.
 pub const WINDOW: usize = 30;
+/// Fewest periods a score runs over, before the window has filled.
+pub const MIN_SCORED: usize = 5;
 /// A delay is taken up when its score is below this fraction of the
 /// current one's...
 const SWITCH_RATIO: f64 = 0.5;
@@ -97,17 +102,14 @@ impl DelayEstimator {
         }
     }
 
-    /// Score of delay `lag` over the window: the mean squared speed
-    /// difference, or `None` when the history is too short for it.
-    fn score(&self, lag: usize) -> Option<f64> {
+    /// Score of delay `lag` over the latest `n` periods: the mean squared
+    /// speed difference.
+    fn score(&self, lag: usize, n: usize) -> f64 {
         // measured.back() came after commands.back() was sent: it is the
         // velocity of the period in which commands[len - 1 - lag] applied.
         let m = self.measured.len();
         let c = self.commands.len();
-        if m < WINDOW || c < m + lag {
-            return None;
-        }
-        let sum: f64 = (0..m)
+        let sum: f64 = (0..n)
             .map(|i| {
                 let meas = self.measured[m - 1 - i];
                 let cmd = self.commands[c - 1 - lag - i];
@@ -116,15 +118,25 @@ impl DelayEstimator {
                 dv * dv + dw * dw
             })
             .sum();
-        Some(sum / m as f64)
+        sum / n as f64
     }
 
     fn update(&mut self) {
-        let Some(current) = self.score(self.delay) else {
+        // The delays the history can score over at least MIN_SCORED
+        // periods, all over the same periods: the window once it has
+        // filled (and the commands reach back far enough for every delay).
+        let (m, c) = (self.measured.len(), self.commands.len());
+        let Some(longest) = c.checked_sub(MIN_SCORED) else {
             return;
         };
-        let best = (0..=MAX_DELAY_PERIODS)
-            .filter_map(|lag| self.score(lag).map(|s| (lag, s)))
+        let highest = MAX_DELAY_PERIODS.min(longest);
+        let n = m.min(c - highest);
+        if n < MIN_SCORED || self.delay > highest {
+            return;
+        }
+        let current = self.score(self.delay, n);
+        let best = (0..=highest)
+            .map(|lag| (lag, self.score(lag, n)))
             .min_by(|a, b| a.1.total_cmp(&b.1));
         if let Some((lag, s)) = best {
             if s < SWITCH_RATIO * current && current - s > SWITCH_MARGIN {
@@ -167,6 +179,26 @@ mod tests {
                 assert_eq!(est.delay(), truth, "truth {truth}, prior {prior}");
             }
         }
+    }
+
+    #[test]
+    fn the_delay_is_found_before_the_window_has_filled() {
+        // A delivery's first second: MIN_SCORED periods to score over, and
+        // enough commands behind them for the delays to be told apart.
+        for truth in 0..=3 {
+            for prior in [0, 1] {
+                let mut est = DelayEstimator::new(prior);
+                drive(&mut est, truth, MIN_SCORED + truth + 3);
+                assert_eq!(est.delay(), truth, "truth {truth}, prior {prior}");
+            }
+        }
+    }
+
+    #[test]
+    fn too_short_a_history_leaves_the_prior() {
+        let mut est = DelayEstimator::new(0);
+        drive(&mut est, 2, MIN_SCORED);
+        assert_eq!(est.delay(), 0);
     }
 
     #[test]

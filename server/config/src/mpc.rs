@@ -172,10 +172,11 @@ pub struct MpcSettings {
     /// 4, "A finish for routes"). Range [0, 100].
     pub route_finish_length: f64,
     /// Pose goals with a route: how much heavier the route's weights are
-    /// over its finish (`route_finish_length`). Default 6: over seven seed
-    /// sets of the physics plant's realistic rows every goal arrived within
-    /// 0.03 m, where 3 left one box 7.8 cm past its goal (BENCHMARKS.md
-    /// section 4, "The finish over other draws"). Range [1, 1000].
+    /// over its finish (`route_finish_length`). Default 8: with the delay
+    /// estimated from a delivery's first half second it gave the fewest
+    /// goals passed beside at 0.03 m over seven seed sets of the physics
+    /// plant's realistic rows (BENCHMARKS.md section 4, "The delay from
+    /// the first half second"). Range [1, 1000].
     pub route_finish_factor: f64,
     /// Pose goals with a route: box speed along the route's straight parts,
     /// m/s, up to `route_approach_length` before its end; the turns and
@@ -246,7 +247,7 @@ impl Default for MpcSettings {
             route_radius: 0.6,
             route_weight: 0.3,
             route_finish_length: 0.25,
-            route_finish_factor: 6.0,
+            route_finish_factor: 8.0,
             route_cruise_speed: None,
             route_approach_length: 0.5,
             mode: MpcMode::default(),
