@@ -357,10 +357,10 @@ fn ipopt_options(config: &Config) -> Options {
         //
         // Ipopt's defaults refine every solution of the KKT system at least
         // once and until its residual ratio is below 1e-10: two back-solves
-        // per iteration here. With `tol` 1e-4 a ratio of 1e-8
-        // is ample, and one back-solve per iteration suffices; refinement
-        // still runs when a solution is worse (BENCHMARKS.md section 6,
-        // "One back-solve per iteration").
+        // per iteration here. With `tol` 1e-4 a ratio of 1e-8 is ample, and
+        // one back-solve per iteration suffices; refinement still runs when
+        // a solution is worse (BENCHMARKS.md section 6, "One back-solve per
+        // iteration").
         extra: vec![
             ("mumps_permuting_scaling".into(), OptionValue::Int(0)),
             ("mumps_scaling".into(), OptionValue::Int(0)),
