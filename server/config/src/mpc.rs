@@ -173,7 +173,7 @@ pub struct MpcSettings {
     pub route_finish_length: f64,
     /// Pose goals with a route: how much heavier the route's weights are
     /// over its finish (`route_finish_length`). Default 8: with the delay
-    /// estimated from a delivery's first half second it gave the fewest
+    /// estimated from a delivery's first five periods it gave the fewest
     /// goals passed beside at 0.03 m over seven seed sets of the physics
     /// plant's realistic rows (BENCHMARKS.md section 4, "The delay from
     /// the first half second"). Range [1, 1000].
