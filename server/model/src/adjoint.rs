@@ -79,11 +79,42 @@ impl Model {
         let r1 = src0 * g0 + src1 * g1 + g2;
         let r2 = sp * g0 - cp * g1;
         let d2 = d * d;
-        let det = d2 * (m * m) + m * inertia;
-        let idet = det.recip();
         let a11 = (d2 + s * s) * m + inertia;
-        let qa = (r1 * m + r2 * (m * s)) * idet;
-        let qb = (r1 * (m * s) + r2 * a11) * idet;
+        // Contact friction (see `Model::solve_contact`): `c` per unit push
+        // force, `f0` the push force at φ̈ = 0, and r1, r2 and det with
+        // their terms. Without it, the frictionless solve alone.
+        let rr = self.robot.radius;
+        let (mu_c, k_c) = (self.object.contact_mu, self.object.contact_steepness / 2.0);
+        let friction = (mu_c != 0.0).then(|| {
+            let sig = ((dd - phid * rr) * k_c).tanh();
+            let f0 = cp * (b0 * m - w0) + sp * (b1 * m - w1);
+            let c = sig * mu_c;
+            let cmd = c * d * m;
+            ContactFriction {
+                sig,
+                c,
+                f0,
+                r1: r1 + c * f0 * rr,
+                r2: r2 - c * f0,
+                cmd,
+                a1: -cmd + m * s,
+                a2: a11 - cmd * rr,
+            }
+        });
+        let (idet, qa, qb) = match &friction {
+            None => {
+                let idet = (d2 * (m * m) + m * inertia).recip();
+                let qa = (r1 * m + r2 * (m * s)) * idet;
+                let qb = (r1 * (m * s) + r2 * a11) * idet;
+                (idet, qa, qb)
+            }
+            Some(f) => {
+                let idet = (d2 * (m * m) + m * inertia + f.cmd * (m * hw)).recip();
+                let qa = (f.r1 * m + f.r2 * (m * s)) * idet;
+                let qb = (f.r1 * f.a1 + f.r2 * f.a2) * idet;
+                (idet, qa, qb)
+            }
+        };
         let f = [v * ct, v * st, w, a, xi, phid, dd, qa, qb];
 
         // ---- reverse ----
@@ -93,22 +124,58 @@ impl Model {
         th_b += mu[1] * v * ct - mu[0] * v * st;
         v_b += mu[0] * ct + mu[1] * st;
         let (qa_b, qb_b) = (mu[7], mu[8]);
-        let idet_b = qa_b * (r1 * m + r2 * (m * s)) + qb_b * (r1 * (m * s) + r2 * a11);
-        let r1_b = (qa_b * m + qb_b * (m * s)) * idet;
-        let r2_b = (qa_b * (m * s) + qb_b * a11) * idet;
-        // a11 = (d² + s²) m + I, det = m² d² + m I, idet = 1/det.
-        let d2_b = qb_b * r2 * idet * m - idet_b * idet * idet * (m * m);
-        d_b += d * d2_b * 2.0;
         let (mut sp_b, mut cp_b, mut st_b, mut ct_b) = (z, z, z, z);
+        // a11 = (d² + s²) m + I, det = m² d² + m I (+ cmd m hw with contact
+        // friction), idet = 1/det.
+        let (r1_b, r2_b, friction_b) = match &friction {
+            None => {
+                let idet_b = qa_b * (r1 * m + r2 * (m * s)) + qb_b * (r1 * (m * s) + r2 * a11);
+                let r1_b = (qa_b * m + qb_b * (m * s)) * idet;
+                let r2_b = (qa_b * (m * s) + qb_b * a11) * idet;
+                let d2_b = qb_b * r2 * idet * m - idet_b * idet * idet * (m * m);
+                d_b += d * d2_b * 2.0;
+                (r1_b, r2_b, None)
+            }
+            Some(f) => {
+                let idet_b =
+                    qa_b * (f.r1 * m + f.r2 * (m * s)) + qb_b * (f.r1 * f.a1 + f.r2 * f.a2);
+                // The adjoints of the friction's r1 and r2 are those of the
+                // frictionless ones (r1 += c f0 r_r, r2 -= c f0).
+                let r1_b = (qa_b * m + qb_b * f.a1) * idet;
+                let r2_b = (qa_b * (m * s) + qb_b * f.a2) * idet;
+                let det_b = -idet_b * idet * idet;
+                let d2_b = qb_b * f.r2 * idet * m + det_b * (m * m);
+                d_b += d * d2_b * 2.0;
+                // cmd = c m d; c = μ_c tanh(k_c (ḋ - r_r φ̇)); f0 = n · (m b - w).
+                let cmd_b = det_b * (m * hw) - qb_b * (f.r1 + f.r2 * rr) * idet;
+                d_b += cmd_b * f.c * m;
+                let c_b = cmd_b * d * m + (r1_b * rr - r2_b) * f.f0;
+                let f0_b = (r1_b * rr - r2_b) * f.c;
+                cp_b += f0_b * (b0 * m - w0);
+                sp_b += f0_b * (b1 * m - w1);
+                let slip_b = c_b * ((f.sig * f.sig * -1.0 + 1.0) * (mu_c * k_c));
+                dd_b += slip_b;
+                phid_b -= slip_b * rr;
+                // The friction's share of the adjoints of b and w.
+                (r1_b, r2_b, Some((f0_b * cp, f0_b * sp)))
+            }
+        };
         let (mut src0_b, mut src1_b) = (r1_b * g0, r1_b * g1);
         let g0_b = r1_b * src0 + r2_b * sp;
         let g1_b = r1_b * src1 - r2_b * cp;
         let g2_b = r1_b;
         sp_b += r2_b * g0;
         cp_b -= r2_b * g1;
-        let (w0_b, w1_b, w2_b) = (g0_b, g1_b, g2_b);
-        let b0_b = g0_b * (-m);
-        let b1_b = g1_b * (-m);
+        let (mut w0_b, mut w1_b, w2_b) = (g0_b, g1_b, g2_b);
+        let mut b0_b = g0_b * (-m);
+        let mut b1_b = g1_b * (-m);
+        if let Some((f0_cp, f0_sp)) = friction_b {
+            // f0 = cp (m b0 - w0) + sp (m b1 - w1).
+            b0_b += f0_cp * m;
+            b1_b += f0_sp * m;
+            w0_b -= f0_cp;
+            w1_b -= f0_sp;
+        }
         xi_b -= g2_b * inertia;
         let (mut vo0_b, mut vo1_b, mut pd_b) = (z, z, z);
         for (c, &(sx, sy)) in corner.iter().zip(SIGNS.iter()) {
@@ -253,4 +320,17 @@ impl Model {
         }
         (x_b, u_b)
     }
+}
+
+/// The forward values of the contact friction's terms in
+/// [`Model::derivative_vjp`], kept for its reverse sweep.
+struct ContactFriction<T> {
+    sig: T,
+    c: T,
+    f0: T,
+    r1: T,
+    r2: T,
+    cmd: T,
+    a1: T,
+    a2: T,
 }

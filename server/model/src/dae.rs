@@ -83,13 +83,30 @@ pub fn solve(model: &Model, x: &State, u: &Control) -> Option<DaeSolution> {
         wg[2] += c[0] * f[1] - c[1] * f[0];
     }
 
+    // Contact friction: the robot's rim point at the contact moves at
+    // v_r + ω_r r_r t, the object's material point there at
+    // v_o + ψ̇ × (-W/2 n + d t); the friction on the object is c f_n t, c
+    // the smoothed coefficient of their slip along t.
+    let cp = [
+        -obj.depth / 2.0 * n[0] + d * t[0],
+        -obj.depth / 2.0 * n[1] + d * t[1],
+    ];
+    let rim = [
+        vr[0] + w * model.robot.radius * t[0],
+        vr[1] + w * model.robot.radius * t[1],
+    ];
+    let point = [vo[0] - psid * cp[1], vo[1] + psid * cp[0]];
+    let slip = dot(t, [rim[0] - point[0], rim[1] - point[1]]);
+    let c = obj.contact_mu * (2.0 / (1.0 + (-obj.contact_steepness * slip).exp()) - 1.0);
+
     // Unknowns [ẍ_o, ÿ_o, ψ̈, f_n]. The contact point is -W/2 n + d t from the
-    // centre, so the push force's moment is (d t × n) f_n = -d f_n.
+    // centre, so the push force's moment is (d t × n) f_n = -d f_n, and the
+    // friction's (-W/2 n × t) c f_n = -W/2 c f_n.
     #[rustfmt::skip]
     let k = Matrix4::new(
-        m, 0.0, 0.0, -n[0],
-        0.0, m, 0.0, -n[1],
-        0.0, 0.0, inertia, d,
+        m, 0.0, 0.0, -(n[0] + c * t[0]),
+        0.0, m, 0.0, -(n[1] + c * t[1]),
+        0.0, 0.0, inertia, d + c * obj.depth / 2.0,
         -n[0], -n[1], dot(t, e), 0.0,
     );
     // n·ë + 2ψ̇ t·ė + ψ̈ t·e - ψ̇² n·e = 0, with ë = p̈_r - p̈_o.

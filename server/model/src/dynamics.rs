@@ -1,6 +1,22 @@
 //! The free-pushing dynamics in generalized coordinates (MODEL.md section 4),
 //! written once, generic over the scalar type, so that the same code gives
 //! values (`f64`) and exact first and second derivatives (`num-dual` types).
+//!
+//! Beyond MODEL.md, the contact may have friction (`ObjectParams::contact_mu`,
+//! default 0, the paper's frictionless contact). The robot's rim at the
+//! contact slides along the face at `v_slip = ḋ - r_r φ̇` relative to the
+//! object (its centre moves at ḋ along the face, and it turns at -φ̇
+//! relative to the object), and drags the object along the face tangent `t`
+//! with `c f_n`, `c = μ_c tanh(k_c v_slip / 2)`. That force does virtual
+//! work along `q`: `J_qᵀ [t; (-W_o/2 n + d t) × t] = [r_r, -1]`, so the GCM
+//! becomes `(J_qᵀ M_o J_q) q̈ = J_qᵀ (w_g - M_o b) + c f_n [r_r, -1]`, and
+//! as `f_n = n · (m_o P̈ - w_g) = m_o d φ̈ + f₀` (`t ⟂ n`) is linear in q̈,
+//! it is still a 2×2 solve, with determinant `m_o (m_o d² + c m_o d W_o/2 +
+//! I_o)`. That stays positive for every `d` while `m_o μ_c² W_o² / 16 <
+//! I_o` (`ObjectParams::validate` asks for a margin of 2); beyond it the
+//! contact would jam. The DAE form (`dae`) applies `f_n (n + c t)` at the
+//! contact point and computes the slip from the world velocities of the
+//! two material points, so the tests check this derivation too.
 
 use crate::Scalar;
 
@@ -126,9 +142,17 @@ impl Model {
             a * cos_th - vw * sin_th + xi * src[0] - pw2 * rc[0] + two_pd_dd * cos_psi,
             a * sin_th + vw * cos_th + xi * src[1] - pw2 * rc[1] + two_pd_dd * sin_psi,
         ];
+        // The robot's rim slides along the face at `ḋ - r_r φ̇` relative to
+        // the object (its centre moves at ḋ along the face, and it turns at
+        // -φ̇ relative to the object).
+        let slip_friction = (self.object.contact_mu != 0.0).then(|| {
+            let slip = dd - phid * self.robot.radius;
+            (slip * (self.object.contact_steepness / 2.0)).tanh() * self.object.contact_mu
+        });
         Kinematics {
             d,
             xi,
+            slip_friction,
             sin_psi,
             cos_psi,
             psi_dot,
@@ -169,8 +193,8 @@ impl Model {
         wrench
     }
 
-    /// Solves `(J_qᵀ M J_q) q̈ = J_qᵀ (w_g - M b)`; returns `q̈` and the
-    /// friction wrench.
+    /// Solves `(J_qᵀ M J_q) q̈ = J_qᵀ (w_g + w_c - M b)`, `w_c` the contact
+    /// friction's wrench; returns `q̈` and the ground friction wrench.
     fn solve_contact<T: Scalar>(&self, k: &Kinematics<T>) -> ([T; 2], [T; 3]) {
         let m = self.object.mass;
         let i = self.inertia;
@@ -182,9 +206,25 @@ impl Model {
         let r2 = k.sin_psi * g[0] - k.cos_psi * g[1];
         // J_qᵀ M J_q = [[m (s² + d²) + I, -m s], [-m s, m]], det = m² d² + m I.
         let d2 = k.d * k.d;
-        let inv_det = (d2 * (m * m) + m * i).recip();
+        let a11 = (d2 + s * s) * m + i;
+        let det = d2 * (m * m) + m * i;
+        let Some(c) = k.slip_friction else {
+            let inv_det = det.recip();
+            let phi_dd = (r1 * m + r2 * (m * s)) * inv_det;
+            let d_dd = (r1 * (m * s) + r2 * a11) * inv_det;
+            return ([phi_dd, d_dd], w);
+        };
+        // Contact friction (module docs): `c f_n` along the face,
+        // `c = μ_c tanh(k_c v_slip / 2)`, with `f_n = m d φ̈ + f₀` linear in
+        // q̈; its generalized force is `c f_n [r_r, -1]`.
+        let f0 = k.cos_psi * (k.b[0] * m - w[0]) + k.sin_psi * (k.b[1] * m - w[1]);
+        let rr = self.robot.radius;
+        let r1 = r1 + c * f0 * rr;
+        let r2 = r2 - c * f0;
+        let cmd = c * k.d * m;
+        let inv_det = (det + cmd * (m * self.object.depth / 2.0)).recip();
         let phi_dd = (r1 * m + r2 * (m * s)) * inv_det;
-        let d_dd = (r1 * (m * s) + r2 * ((d2 + s * s) * m + i)) * inv_det;
+        let d_dd = (r1 * (-cmd + m * s) + r2 * (a11 - cmd * rr)) * inv_det;
         ([phi_dd, d_dd], w)
     }
 
@@ -202,6 +242,9 @@ impl Model {
 struct Kinematics<T> {
     d: T,
     xi: T,
+    /// `μ_c tanh(k_c v_slip / 2)`: the contact friction per unit push
+    /// force (`None` without contact friction).
+    slip_friction: Option<T>,
     sin_psi: T,
     cos_psi: T,
     psi_dot: T,

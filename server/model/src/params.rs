@@ -166,6 +166,20 @@ pub struct ObjectParams {
     pub friction_steepness: f64,
     /// Friction law. Default `tanh` (the paper's).
     pub friction_model: FrictionModel,
+    /// Coulomb friction coefficient μ_c between the robot and the pushed
+    /// face (an extension of MODEL.md, derived in the `dynamics` module):
+    /// the robot sliding or turning along the face drags the box with
+    /// `μ_c f_n` along it, smoothed by `tanh(k_c v / 2)` of the slip speed.
+    /// Default 0, the paper's frictionless contact: on the physics plant
+    /// (bumper μ 0.1), 0.05 removed the realistic rows' new routes but cost
+    /// the S-curve its finish (BENCHMARKS.md section 4, "Robot-face
+    /// friction"). Range [0, 1], and at most `sqrt(8 I / (m depth²))`
+    /// (see `validate`).
+    pub contact_mu: f64,
+    /// Steepness k_c of the contact friction's smoothing, s/m. Default 40:
+    /// at the slip speeds of a push (2-8 cm/s) it gives 40-90 % of
+    /// Coulomb friction. Range [0.01, 200].
+    pub contact_steepness: f64,
 }
 
 impl Default for ObjectParams {
@@ -178,6 +192,8 @@ impl Default for ObjectParams {
             mu: 0.4,
             friction_steepness: 3.0,
             friction_model: FrictionModel::Tanh,
+            contact_mu: 0.0,
+            contact_steepness: 40.0,
         }
     }
 }
@@ -190,7 +206,8 @@ impl ObjectParams {
     }
 
     /// Ranges: depth and width [0.01, 10] m, mass [0.01, 10⁴] kg, inertia
-    /// [10⁻⁶, 10⁵] kg m², mu [0, 5], friction_steepness [0.01, 1000] s/m.
+    /// [10⁻⁶, 10⁵] kg m², mu [0, 5], friction_steepness [0.01, 1000] s/m,
+    /// contact_mu [0, 1], contact_steepness [0.01, 200] s/m.
     pub fn validate(&self) -> Result<(), ParamError> {
         check_range("object.depth", self.depth, 0.01, 10.0)?;
         check_range("object.width", self.width, 0.01, 10.0)?;
@@ -204,6 +221,30 @@ impl ObjectParams {
             self.friction_steepness,
             0.01,
             1000.0,
-        )
+        )?;
+        check_range("object.contact_mu", self.contact_mu, 0.0, 1.0)?;
+        check_range(
+            "object.contact_steepness",
+            self.contact_steepness,
+            0.01,
+            200.0,
+        )?;
+        // With friction at the contact, the contact accelerations solve a
+        // system whose determinant is `m (m d² + c m d depth/2 + I)`, `|c| ≤
+        // μ_c`: it stays away from zero for every `d` only while
+        // `m μ_c² depth² / 16 < I` (a box too light in yaw for its bumper
+        // would be pushed into the paradox of a contact that jams).
+        let jam = self.mass * self.contact_mu * self.contact_mu * self.depth * self.depth / 16.0;
+        if 2.0 * jam > self.inertia() {
+            return Err(ParamError::new(
+                "object.contact_mu",
+                format!(
+                    "too grippy for the box's yaw inertia: needs mass · contact_mu² · depth² / 8                      ≤ inertia ({:.3e} > {:.3e})",
+                    2.0 * jam,
+                    self.inertia()
+                ),
+            ));
+        }
+        Ok(())
     }
 }

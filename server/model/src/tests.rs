@@ -40,6 +40,18 @@ fn models() -> Vec<Model> {
             mu: 0.6,
             friction_steepness: 4.0,
             friction_model: FrictionModel::Tanh,
+            contact_mu: 0.3,
+            contact_steepness: 20.0,
+        },
+    );
+    // A grippy bumper with a stiff smoothing: the contact friction's terms
+    // at their largest.
+    let bumper = Model::new(
+        RobotParams::default(),
+        ObjectParams {
+            contact_mu: 0.8,
+            contact_steepness: 60.0,
+            ..ObjectParams::default()
         },
     );
     let iso = Model::new(
@@ -50,7 +62,7 @@ fn models() -> Vec<Model> {
             ..ObjectParams::default()
         },
     );
-    vec![paper, other, iso]
+    vec![paper, other, iso, bumper]
 }
 
 fn stacked(x: &State, u: &Control) -> [f64; NX + NU] {
@@ -471,4 +483,72 @@ fn params_reject_invalid_values_naming_the_field() {
     assert_eq!(ok.mass, 2.0);
     assert_eq!(ok.width, 0.585);
     assert!((ok.inertia() - 2.0 * (0.386f64.powi(2) + 0.585f64.powi(2)) / 12.0).abs() < 1e-15);
+}
+
+#[test]
+fn contact_friction_is_checked_against_a_jamming_contact() {
+    for (o, field) in [
+        (
+            ObjectParams {
+                contact_mu: 1.5,
+                ..ObjectParams::default()
+            },
+            "object.contact_mu",
+        ),
+        (
+            ObjectParams {
+                contact_steepness: 0.0,
+                ..ObjectParams::default()
+            },
+            "object.contact_steepness",
+        ),
+        // A box that barely resists turning: m μ_c² depth² / 8 > I.
+        (
+            ObjectParams {
+                contact_mu: 0.8,
+                inertia: Some(0.004),
+                ..ObjectParams::default()
+            },
+            "object.contact_mu",
+        ),
+    ] {
+        assert_eq!(o.validate().unwrap_err().field, field, "{o:?}");
+    }
+    let grippy = ObjectParams {
+        contact_mu: 1.0,
+        ..ObjectParams::default()
+    };
+    assert!(
+        grippy.validate().is_ok(),
+        "the paper's box takes any μ_c ≤ 1"
+    );
+}
+
+#[test]
+fn contact_friction_drags_the_box_along_the_robot_s_slide_and_dissipates() {
+    // The robot slides along the face (ḋ > 0) while pushing: with friction
+    // the box is dragged the same way, so d grows more slowly than without.
+    let free = Model::new(RobotParams::default(), ObjectParams::default());
+    let grippy = Model::new(
+        RobotParams::default(),
+        ObjectParams {
+            contact_mu: 0.5,
+            ..ObjectParams::default()
+        },
+    );
+    let x = [0.0, 0.0, 0.0, 0.2, 0.0, 0.0, 0.05, 0.0, 0.1];
+    let u = [0.3, 0.0];
+    let [_, d_free] = free.contact_accelerations(&x, &u);
+    let [_, d_grippy] = grippy.contact_accelerations(&x, &u);
+    assert!(free.push_force(&x, &u) > 0.0);
+    assert!(d_grippy < d_free, "{d_grippy} against {d_free}");
+    // With μ_c = 0 the friction path is not taken at all.
+    let zero = Model::new(
+        RobotParams::default(),
+        ObjectParams {
+            contact_steepness: 5.0,
+            ..ObjectParams::default()
+        },
+    );
+    assert_eq!(zero.derivative(&x, &u), free.derivative(&x, &u));
 }

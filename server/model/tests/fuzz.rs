@@ -75,19 +75,32 @@ fn object() -> impl Strategy<Value = ObjectParams> {
         within(0.0, 5.0),
         within(0.01, 1000.0),
         any::<bool>(),
+        within(0.0, 1.0),
+        within(0.01, 200.0),
     )
-        .prop_map(|(depth, width, mass, inertia, mu, k, iso)| ObjectParams {
-            depth,
-            width,
-            mass,
-            inertia,
-            mu,
-            friction_steepness: k,
-            friction_model: if iso {
-                FrictionModel::Isotropic
-            } else {
-                FrictionModel::Tanh
+        .prop_map(
+            |(depth, width, mass, inertia, mu, k, iso, contact_mu, k_c)| ObjectParams {
+                depth,
+                width,
+                mass,
+                inertia,
+                mu,
+                friction_steepness: k,
+                friction_model: if iso {
+                    FrictionModel::Isotropic
+                } else {
+                    FrictionModel::Tanh
+                },
+                contact_mu,
+                contact_steepness: k_c,
             },
+        )
+        .prop_map(|mut o| {
+            // contact_mu as a fraction of what the box's yaw inertia allows
+            // (`ObjectParams::validate`: m μ_c² depth² / 8 ≤ I).
+            let most = (8.0 * o.inertia() / (o.mass * o.depth * o.depth)).sqrt();
+            o.contact_mu *= most.min(1.0) * 0.999;
+            o
         })
 }
 
@@ -208,7 +221,7 @@ proptest! {
 /// of its OCP with contact rates up to 1, when the robot's turn rate stays
 /// within `omega` over the steps: a given inertia at least a tenth of the
 /// uniform box's (as Simulate requires), the friction's slope `μ g k h ≤
-/// 1`, a turn of at most half a radian per step (at `omega` plus a contact
+/// 1` and the contact friction's `μ_c g k_c h ≤ 1`, a turn of at most half a radian per step (at `omega` plus a contact
 /// rate of 1), a slide along the face of at most a quarter of the box per
 /// step (at 1 m/s), and `κ h ≤ 5` with `κ = m s² / I`, which sets how
 /// fast the relative yaw runs away when the box barely resists turning (at
@@ -224,6 +237,7 @@ fn resolved(m: &Model, h: f64, omega: f64) -> bool {
     let kappa = o.mass * m.s * m.s / o.inertia();
     o.inertia() >= MIN_SIMULATE_INERTIA_FRACTION * uniform
         && o.mu * 9.81 * o.friction_steepness * h <= 1.0
+        && o.contact_mu * 9.81 * o.contact_steepness * h <= 1.0
         && kappa * h <= 5.0
         && (omega + 1.0) * h <= 0.5
         && h <= o.width.min(o.depth) / 4.0
@@ -343,8 +357,10 @@ fn simulate_model() -> impl Strategy<Value = Model> {
             (o.inertia()
                 >= MIN_SIMULATE_INERTIA_FRACTION * o.mass * (o.depth * o.depth + o.width * o.width)
                     / 12.0
-                    * 0.999999)
-                .then(|| Model::new(m.robot, o))
+                    * 0.999999
+                // The new inertia must also leave the contact unjammed.
+                && o.validate().is_ok())
+            .then(|| Model::new(m.robot, o))
         })
 }
 
