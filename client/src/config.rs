@@ -86,6 +86,10 @@ impl ObjectBuilder {
         mu: f64,
         /// Steepness of the friction sigmoid, s/m
         friction_steepness: f64,
+        /// Robot-face Coulomb friction μ_c (0: frictionless, the paper's)
+        contact_mu: f64,
+        /// Steepness of the contact friction's smoothing, s/m
+        contact_steepness: f64,
     }
 
     /// Friction law

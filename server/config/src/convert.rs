@@ -145,6 +145,12 @@ pub fn config_from_proto(
             "object.friction_steepness",
             o.friction_steepness,
         )?;
+        set(&mut object.contact_mu, "object.contact_mu", o.contact_mu)?;
+        set(
+            &mut object.contact_steepness,
+            "object.contact_steepness",
+            o.contact_steepness,
+        )?;
         object.inertia = opt_finite("object.inertia", o.inertia)?;
         object.friction_model = match pb::FrictionModel::try_from(o.friction_model) {
             Ok(pb::FrictionModel::Unspecified) => FrictionModel::default(),
@@ -313,6 +319,8 @@ pub fn config_to_proto(c: &Config) -> pb::Config {
                 FrictionModel::Tanh => pb::FrictionModel::Tanh,
                 FrictionModel::Isotropic => pb::FrictionModel::Isotropic,
             } as i32,
+            contact_mu: Some(o.contact_mu),
+            contact_steepness: Some(o.contact_steepness),
         }),
         mpc: Some(pb::MpcSettings {
             horizon: Some(m.horizon as u32),
@@ -838,6 +846,8 @@ mod tests {
                 mu: Some(0.3),
                 friction_steepness: Some(2.0),
                 friction_model: pb::FrictionModel::Isotropic as i32,
+                contact_mu: Some(0.15),
+                contact_steepness: Some(30.0),
             }),
             mpc: Some(pb::MpcSettings {
                 horizon: Some(20),
@@ -914,6 +924,7 @@ mod tests {
             [o.depth, o.width, o.mass, o.mu, o.friction_steepness],
             [0.4, 0.6, 2.0, 0.3, 2.0]
         );
+        assert_eq!((o.contact_mu, o.contact_steepness), (0.15, 30.0));
         assert_eq!(o.inertia, Some(0.1));
         assert_eq!(o.friction_model, FrictionModel::Isotropic);
         let m = got.mpc;
@@ -1363,6 +1374,29 @@ mod tests {
                     ..Default::default()
                 })),
                 "config.object.friction_steepness",
+            ),
+            (
+                session(object(pb::ObjectParams {
+                    contact_mu: Some(1.2),
+                    ..Default::default()
+                })),
+                "config.object.contact_mu",
+            ),
+            (
+                session(object(pb::ObjectParams {
+                    contact_steepness: Some(500.0),
+                    ..Default::default()
+                })),
+                "config.object.contact_steepness",
+            ),
+            (
+                // Within its range, but too grippy for so light a yaw.
+                session(object(pb::ObjectParams {
+                    contact_mu: Some(0.9),
+                    inertia: Some(0.003),
+                    ..Default::default()
+                })),
+                "config.object.contact_mu",
             ),
             (
                 session(object(pb::ObjectParams {

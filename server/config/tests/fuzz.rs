@@ -114,9 +114,21 @@ fn object() -> impl Strategy<Value = pb::ObjectParams> {
         field(),
         field(),
         enum_number(),
+        field(),
+        field(),
     )
         .prop_map(
-            |(depth, width, mass, inertia, mu, friction_steepness, friction_model)| {
+            |(
+                depth,
+                width,
+                mass,
+                inertia,
+                mu,
+                friction_steepness,
+                friction_model,
+                contact_mu,
+                contact_steepness,
+            )| {
                 pb::ObjectParams {
                     depth,
                     width,
@@ -125,6 +137,8 @@ fn object() -> impl Strategy<Value = pb::ObjectParams> {
                     mu,
                     friction_steepness,
                     friction_model,
+                    contact_mu,
+                    contact_steepness,
                 }
             },
         )
