@@ -566,6 +566,9 @@ pub struct Row {
     /// draws its box and noise with seed `seed + i` (0: the recorded
     /// benchmarks').
     pub seed: u64,
+    /// The physics plant's robot-face friction instead of its default
+    /// (`bench --plant-contact-mu`).
+    pub contact_mu: Option<f64>,
 }
 
 impl Row {
@@ -598,11 +601,15 @@ impl Row {
     }
 
     fn settings(&self, index: usize) -> PlantSettings {
-        if self.realistic {
+        let mut settings = if self.realistic {
             PlantSettings::realistic(self.plant, self.seed.wrapping_add(index as u64))
         } else {
             PlantSettings::nominal(self.plant)
+        };
+        if let Some(mu) = self.contact_mu {
+            settings.physics.contact_mu = mu;
         }
+        settings
     }
 
     /// The true box's floor friction in scenario number `index`.
@@ -622,6 +629,7 @@ pub fn rows(plants: &[PlantKind], realistic: Option<bool>, seed: u64) -> Vec<Row
                     plant,
                     realistic: r,
                     seed,
+                    contact_mu: None,
                 });
             }
         }
@@ -993,5 +1001,22 @@ mod tests {
         // Nominal rows draw nothing.
         let nominal = rows(&[PlantKind::Model], Some(false), 100).remove(0);
         assert_eq!(nominal.plant_mu(&config, 3), config.object.mu);
+    }
+
+    #[test]
+    fn a_plant_contact_mu_reaches_every_row_s_physics_plant() {
+        let default = freepush_plant::PhysicsSettings::default().contact_mu;
+        for mut row in rows(&[PlantKind::Physics], None, 0) {
+            assert_eq!(row.settings(2).physics.contact_mu, default);
+            row.contact_mu = Some(0.3);
+            assert_eq!(row.settings(2).physics.contact_mu, 0.3);
+            // The rest of the row's plant stays as it was.
+            let (mut with, without) = (row.settings(2), {
+                row.contact_mu = None;
+                row.settings(2)
+            });
+            with.physics.contact_mu = without.physics.contact_mu;
+            assert_eq!(with, without);
+        }
     }
 }

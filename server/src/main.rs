@@ -77,6 +77,12 @@ enum Command {
         /// check that a result is not one draw's luck.
         #[arg(long, default_value_t = 0)]
         seed: u64,
+        /// The physics plant's robot-face friction coefficient (default
+        /// that of `plant.physics.contact_mu`, 0.1), to measure how much
+        /// the contact friction the controller's model leaves out (or
+        /// models with `object.contact_mu`) costs.
+        #[arg(long)]
+        plant_contact_mu: Option<f64>,
         /// Also write every control step to this file, one JSON object per
         /// line (scenario, time, true box pose, state, command, solver
         /// figures).
@@ -125,6 +131,7 @@ fn run(cli: Cli) -> Result<bool, CliError> {
             no_templates,
             no_seed_templates,
             seed,
+            plant_contact_mu,
             trace,
         }) => {
             let plants = if plants.is_empty() {
@@ -132,11 +139,19 @@ fn run(cli: Cli) -> Result<bool, CliError> {
             } else {
                 plants
             };
-            let rows = cli::rows(&plants, rows.map(|r| r == "realistic"), seed);
+            let mut rows = cli::rows(&plants, rows.map(|r| r == "realistic"), seed);
             // The range of a session's goal_tolerance; an hour of simulated time.
             check_range("--goal-tolerance", goal_tolerance, 0.001, 10.0)
                 .and_then(|()| check_range("--time-limit", time_limit, 0.1, 3600.0))
                 .map_err(|e| CliError::Input(e.to_string()))?;
+            if let Some(mu) = plant_contact_mu {
+                // The physics plant's own range (`plant.physics.contact_mu`).
+                check_range("--plant-contact-mu", mu, 0.0, 2.0)
+                    .map_err(|e| CliError::Input(e.to_string()))?;
+                for row in &mut rows {
+                    row.contact_mu = Some(mu);
+                }
+            }
             let modes: Vec<_> = modes
                 .iter()
                 .map(|m| match m.as_str() {
@@ -188,6 +203,7 @@ fn run(cli: Cli) -> Result<bool, CliError> {
                 plant,
                 realistic,
                 seed: 0,
+                contact_mu: None,
             },
             &scenario,
         ),
