@@ -239,7 +239,8 @@ impl ObjectParams {
             return Err(ParamError::new(
                 "object.contact_mu",
                 format!(
-                    "too grippy for the box's yaw inertia: needs mass · contact_mu² · depth² / 8                      ≤ inertia ({:.3e} > {:.3e})",
+                    "too grippy for the box's yaw inertia: needs mass · contact_mu² · depth² / 8 \
+                     ≤ inertia ({:.3e} > {:.3e})",
                     2.0 * jam,
                     self.inertia()
                 ),

@@ -512,7 +512,9 @@ fn contact_friction_is_checked_against_a_jamming_contact() {
             "object.contact_mu",
         ),
     ] {
-        assert_eq!(o.validate().unwrap_err().field, field, "{o:?}");
+        let e = o.validate().unwrap_err();
+        assert_eq!(e.field, field, "{o:?}");
+        assert!(!e.reason.contains("  "), "{}", e.reason);
     }
     let grippy = ObjectParams {
         contact_mu: 1.0,

@@ -19,7 +19,8 @@ so fields added to ``freepush.proto`` are accepted without changes here:
 The JSON configuration schema is the proto's own field names:
 ``{"robot": {"radius", "v_max", "omega_max", "a_max", "xi_max"},
 "object": {"depth", "width", "mass", "inertia", "mu", "friction_steepness",
-"friction_model", "contact_mu", "contact_steepness"}, "mpc": {"horizon", "dt", "substeps", "q", "r",
+"friction_model", "contact_mu", "contact_steepness"}, "mpc": {"horizon",
+"dt", "substeps", "q", "r",
 "stage_position_weight", "contact_angle_weight", "phi_max_deg", "d_margin",
 "min_push_force", "deadline_ms", "max_iter", "warm_iterations", "cold_iterations",
 "truncate_violation", "hessian", "tol", "path_weight",
