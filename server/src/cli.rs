@@ -244,6 +244,9 @@ pub struct ScenarioReport {
     /// The true box's floor friction μ_g (the controller's `object.mu` in
     /// nominal rows, a draw within ±20 % of it in realistic ones).
     pub plant_mu: f64,
+    /// The physics plant's robot-face friction (`bench
+    /// --plant-contact-mu`; null on the model plant).
+    pub plant_contact_mu: Option<f64>,
     /// With online friction adaptation on: the controller's estimate of
     /// μ_g at the last step (null when off).
     pub friction_mu_estimate: Option<f64>,
@@ -476,6 +479,7 @@ pub fn report_of(
         reached: out.reached,
         box_travel_m: out.box_travel(),
         plant_mu,
+        plant_contact_mu: row.plant_contact_mu(),
         friction_mu_estimate: out.steps.last().and_then(|s| s.output.friction_mu),
         delay_periods: out.steps.last().map_or(0, |s| s.output.delay_periods),
         final_error_m: out.final_error,
@@ -615,6 +619,12 @@ impl Row {
     /// The true box's floor friction in scenario number `index`.
     fn plant_mu(&self, config: &Config, index: usize) -> f64 {
         self.settings(index).mismatch.apply(&config.object).mu
+    }
+
+    /// The physics plant's robot-face friction (the same in every
+    /// scenario); `None` on the model plant, which has none.
+    fn plant_contact_mu(&self) -> Option<f64> {
+        (self.plant == PlantKind::Physics).then(|| self.settings(0).physics.contact_mu)
     }
 }
 
@@ -1010,6 +1020,7 @@ mod tests {
             assert_eq!(row.settings(2).physics.contact_mu, default);
             row.contact_mu = Some(0.3);
             assert_eq!(row.settings(2).physics.contact_mu, 0.3);
+            assert_eq!(row.plant_contact_mu(), Some(0.3), "and the report says so");
             // The rest of the row's plant stays as it was.
             let (mut with, without) = (row.settings(2), {
                 row.contact_mu = None;
@@ -1018,5 +1029,9 @@ mod tests {
             with.physics.contact_mu = without.physics.contact_mu;
             assert_eq!(with, without);
         }
+        assert_eq!(
+            rows(&[PlantKind::Model], None, 0)[0].plant_contact_mu(),
+            None
+        );
     }
 }

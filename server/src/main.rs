@@ -145,9 +145,13 @@ fn run(cli: Cli) -> Result<bool, CliError> {
                 .and_then(|()| check_range("--time-limit", time_limit, 0.1, 3600.0))
                 .map_err(|e| CliError::Input(e.to_string()))?;
             if let Some(mu) = plant_contact_mu {
-                // The physics plant's own range (`plant.physics.contact_mu`).
-                check_range("--plant-contact-mu", mu, 0.0, 2.0)
-                    .map_err(|e| CliError::Input(e.to_string()))?;
+                // The physics plant's own check, reported under the flag's name.
+                freepush_plant::PhysicsSettings {
+                    contact_mu: mu,
+                    ..Default::default()
+                }
+                .validate()
+                .map_err(|e| CliError::Input(format!("--plant-contact-mu: {}", e.reason)))?;
                 for row in &mut rows {
                     row.contact_mu = Some(mu);
                 }

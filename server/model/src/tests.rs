@@ -544,7 +544,7 @@ fn contact_friction_drags_the_box_along_the_robot_s_slide_and_dissipates() {
     let [_, d_grippy] = grippy.contact_accelerations(&x, &u);
     assert!(free.push_force(&x, &u) > 0.0);
     assert!(d_grippy < d_free, "{d_grippy} against {d_free}");
-    // With μ_c = 0 the friction path is not taken at all.
+    // With μ_c = 0 the contact's steepness changes nothing.
     let zero = Model::new(
         RobotParams::default(),
         ObjectParams {
