@@ -151,6 +151,8 @@ impl MpcBuilder {
         route_cruise_speed: f64,
         /// Pose goals with a route: length of its approach at `route_speed`, m
         route_approach_length: f64,
+        /// Pose goals with a route: the stage weight on the goal distance of the terminal-cost plans that finish where the route does not
+        route_terminal_weight: f64,
         /// Stable mode: contact friction bounding the curvature
         stable_contact_mu: f64,
         /// Actuation delay of the robot stack, control periods (planned ahead over)

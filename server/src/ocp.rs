@@ -218,7 +218,7 @@ impl PushProblem {
             substeps: mpc.substeps,
             q: mpc.q,
             r: mpc.r,
-            stage_weight: mpc.stage_position_weight,
+            stage_weight: config.terminal_stage_weight(),
             min_push_force: mpc.min_push_force,
             exact_hessian: mpc.hessian == HessianStrategy::Exact,
             stable: mpc.mode == MpcMode::Stable,
@@ -797,6 +797,7 @@ mod tests {
         config.mpc.horizon = 4;
         config.mpc.substeps = 2;
         config.mpc.stage_position_weight = 0.3;
+        config.mpc.route_terminal_weight = 0.3;
         config.mpc.q = [1.0, 2.0, 0.5];
         config.mpc.mode = mode;
         config.mpc.stable_contact_mu = 0.3;

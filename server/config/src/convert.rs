@@ -209,6 +209,11 @@ pub fn config_from_proto(
             "mpc.route_approach_length",
             m.route_approach_length,
         )?;
+        set(
+            &mut mpc.route_terminal_weight,
+            "mpc.route_terminal_weight",
+            m.route_terminal_weight,
+        )?;
         if let Some(k) = m.delay_periods {
             mpc.delay_periods = k as usize;
         }
@@ -352,6 +357,7 @@ pub fn config_to_proto(c: &Config) -> pb::Config {
             route_finish_factor: Some(m.route_finish_factor),
             route_cruise_speed: m.route_cruise_speed,
             route_approach_length: Some(m.route_approach_length),
+            route_terminal_weight: Some(m.route_terminal_weight),
             mode: match m.mode {
                 MpcMode::Free => pb::MpcMode::Free,
                 MpcMode::Stable => pb::MpcMode::Stable,
@@ -876,6 +882,7 @@ mod tests {
                 route_finish_factor: Some(2.0),
                 route_cruise_speed: Some(0.25),
                 route_approach_length: Some(0.7),
+                route_terminal_weight: Some(0.02),
                 // Stable mode refuses min_push_force: its mapping has its own test.
                 mode: pb::MpcMode::Free as i32,
                 stable_contact_mu: Some(0.4),
@@ -960,6 +967,7 @@ mod tests {
             (m.route_cruise_speed, m.route_approach_length),
             (Some(0.25), 0.7)
         );
+        assert_eq!(m.route_terminal_weight, 0.02);
         assert_eq!(m.mode, MpcMode::Free);
         assert_eq!(m.stable_contact_mu, 0.4);
         assert_eq!((m.delay_periods, m.estimate_delay), (2, false));
@@ -1213,6 +1221,13 @@ mod tests {
                     ..Default::default()
                 })),
                 "config.mpc.route_approach_length",
+            ),
+            (
+                session(mpc(pb::MpcSettings {
+                    route_terminal_weight: Some(-0.001),
+                    ..Default::default()
+                })),
+                "config.mpc.route_terminal_weight",
             ),
             (
                 session(mpc(pb::MpcSettings {

@@ -85,6 +85,18 @@ impl Config {
         self.mpc.route_cruise_speed.unwrap_or(self.robot.v_max)
     }
 
+    /// The stage weight on the object's squared distance to the goal of a
+    /// pose goal planned with the terminal cost: `mpc.route_terminal_weight`
+    /// when pose goals have routes (`mpc.route_speed` > 0, so such plans
+    /// finish what a route did not), else `mpc.stage_position_weight`.
+    pub fn terminal_stage_weight(&self) -> f64 {
+        if self.mpc.route_speed > 0.0 {
+            self.mpc.route_terminal_weight
+        } else {
+            self.mpc.stage_position_weight
+        }
+    }
+
     pub fn model(&self) -> Model {
         Model::new(self.robot, self.object)
     }
@@ -225,6 +237,22 @@ mod tests {
         }
         let e = Config::from_json(r#"{"mpc": {"horizn": 3}}"#).unwrap_err();
         assert!(e.reason.contains("horizn"), "{e}");
+    }
+
+    #[test]
+    fn terminal_plans_weigh_the_goal_distance_by_whether_routes_are_on() {
+        let c = Config::from_json(
+            r#"{"mpc": {"stage_position_weight": 0.5, "route_terminal_weight": 0.02}}"#,
+        )
+        .unwrap();
+        assert_eq!(c.terminal_stage_weight(), 0.02);
+        let c = Config::from_json(
+            r#"{"mpc": {"stage_position_weight": 0.5, "route_terminal_weight": 0.02, "route_speed": 0}}"#,
+        )
+        .unwrap();
+        assert_eq!(c.terminal_stage_weight(), 0.5);
+        let e = Config::from_json(r#"{"mpc": {"route_terminal_weight": -1}}"#).unwrap_err();
+        assert_eq!(e.field, "mpc.route_terminal_weight");
     }
 
     #[test]

@@ -56,9 +56,11 @@ pub struct MpcSettings {
     /// Control weight diag(R) on `[a, ξ]`. Default `[1e-3, 1e-3]`. Each in
     /// [0, 10⁶].
     pub r: [f64; 2],
-    /// Weight of the object's squared distance to the goal at every
-    /// interval (a stage cost). Default 0, the paper's terminal cost alone,
-    /// chosen on the physics plant (BENCHMARKS.md section 4): there any
+    /// Pose goals without routes (`route_speed` 0): weight of the object's
+    /// squared distance to the goal at every interval (a stage cost; with
+    /// routes, `route_terminal_weight` takes its place). Default 0, the
+    /// paper's terminal cost alone, chosen on the physics plant
+    /// (BENCHMARKS.md section 4): there any
     /// stage weight (1e-4 to 1e-3 measured) makes plans that rush the box at
     /// the goal, let it drift sideways and stall a few centimetres short
     /// (0.001 reached 4 of 13 nominal goals, 0 reached 13 of 13). On the
@@ -196,6 +198,19 @@ pub struct MpcSettings {
     /// (0.4 and 0.3 arrived sooner and needed new routes on more draws).
     /// Range [0, 100].
     pub route_approach_length: f64,
+    /// Pose goals with a route: the weight of the object's squared
+    /// distance to the goal at every interval of the plans made with the
+    /// terminal cost, in place of `stage_position_weight`. They finish
+    /// where a route does not: a box that came to its route's end beside
+    /// the goal or swung wide of a tight turn, and a goal too close ahead
+    /// for a turn. Default 0.003: on the model plant `left60_1.0m`, whose
+    /// tight turn swings wide there, arrives in 9.9 s instead of 13.2 (at
+    /// 0.05 m; 10.3 instead of 15.2 at 0.03 m), and on the physics plant
+    /// over seven seed sets only goals that had already taken a new route
+    /// moved, by at most 0.2 s (BENCHMARKS.md section 4, "A stage cost
+    /// where the terminal cost finishes"); 0.01 passed that goal beside at
+    /// 0.03 m. Range [0, 10⁶].
+    pub route_terminal_weight: f64,
     /// Free pushing (default) or the stable-pushing baseline, which holds
     /// φ and d at their measured values and bounds the curvature as the
     /// contact friction allows (see `stable_contact_mu`).
@@ -250,6 +265,7 @@ impl Default for MpcSettings {
             route_finish_factor: 8.0,
             route_cruise_speed: None,
             route_approach_length: 0.5,
+            route_terminal_weight: 0.003,
             mode: MpcMode::default(),
             stable_contact_mu: 0.1,
             delay_periods: 0,
@@ -356,6 +372,12 @@ impl MpcSettings {
             self.route_approach_length,
             0.0,
             100.0,
+        )?;
+        check_range(
+            "mpc.route_terminal_weight",
+            self.route_terminal_weight,
+            0.0,
+            1e6,
         )?;
         check_count(
             "mpc.delay_periods",

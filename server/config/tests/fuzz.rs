@@ -171,6 +171,7 @@ fn mpc() -> impl Strategy<Value = pb::MpcSettings> {
             field(),
             count(),
             proptest::option::of(any::<bool>()),
+            field(),
         ),
         (count(), count(), field(), field(), field(), field()),
     )
@@ -188,7 +189,13 @@ fn mpc() -> impl Strategy<Value = pb::MpcSettings> {
                 ),
                 (phi_max_deg, d_margin, min_push_force, deadline_ms, max_iter, hessian, tol),
                 (route_speed, route_radius, route_weight, mode, stable_contact_mu),
-                (route_finish_length, route_finish_factor, delay_periods, estimate_delay),
+                (
+                    route_finish_length,
+                    route_finish_factor,
+                    delay_periods,
+                    estimate_delay,
+                    route_terminal_weight,
+                ),
                 (
                     warm_iterations,
                     cold_iterations,
@@ -224,6 +231,7 @@ fn mpc() -> impl Strategy<Value = pb::MpcSettings> {
                 route_finish_factor,
                 route_cruise_speed,
                 route_approach_length,
+                route_terminal_weight,
                 mode,
                 stable_contact_mu,
                 delay_periods,

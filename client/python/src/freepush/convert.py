@@ -26,7 +26,7 @@ The JSON configuration schema is the proto's own field names:
 "truncate_violation", "hessian", "tol", "path_weight",
 "path_lag_fraction", "route_speed", "route_radius", "route_weight",
 "route_finish_length", "route_finish_factor", "route_cruise_speed",
-"route_approach_length", "mode", "stable_contact_mu",
+"route_approach_length", "route_terminal_weight", "mode", "stable_contact_mu",
 "delay_periods", "estimate_delay"},
 "adaptation": {"enabled", "window", "min_samples", "segment", "min_speed",
 "min_scale", "max_scale", "noise_m", "prior_fraction"}}``, every field optional
