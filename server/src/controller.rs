@@ -115,6 +115,19 @@ const STRAIGHT_SPAN: f64 = 0.1;
 const STRAIGHT_TURN: f64 = 0.05;
 /// Arc length left on a route, m, below which the box has come to its end.
 const ROUTE_END: f64 = 0.01;
+/// A route's approach (`mpc.route_approach_length`) slows the box so that
+/// its swing across the line dies down before the goal. A box that comes
+/// within this much more than the approach of the route's end calm (less
+/// than [`CALM_LATERAL`] m off the line and |φ| below [`CALM_PHI`] rad, as
+/// measured) needs none, and runs on at the cruise speed until it is no
+/// longer calm; from then on the route keeps its approach. The straight
+/// push then arrives in 5.3 s instead of 6.1 on both plants' nominal rows;
+/// on the physics plant's realistic rows the box is never that calm after
+/// a turn or under its pose noise, and nothing changed there (BENCHMARKS.md
+/// section 4, "No approach for a calm box").
+const CALM_LOOK: f64 = 0.5;
+const CALM_LATERAL: f64 = 0.02;
+const CALM_PHI: f64 = 4.0 * std::f64::consts::PI / 180.0;
 
 /// Observed progress (issue 8): a step is *stalled* when the observed box
 /// has come less than [`STALL_MOTION`] closer to the goal over the last
@@ -321,6 +334,9 @@ enum Route {
         path: Arc<BoxPath>,
         tracker: PathTracker,
         tight: bool,
+        /// The box was not calm near the route's end ([`CALM_LOOK`]): the
+        /// route keeps its approach.
+        swung: bool,
     },
     /// With the terminal cost alone: the goal was inside the route's
     /// turning circle, ahead of the box and closer than the robot turns at
@@ -745,6 +761,7 @@ impl Controller {
             path: route,
             tracker,
             tight,
+            swung,
         } = &mut self.route
         else {
             return Ok(None);
@@ -759,8 +776,16 @@ impl Controller {
             self.route = Route::Terminal;
             return Ok(None);
         }
+        let (approach, calm) = route_approach(
+            self.config.mpc.route_approach_length,
+            status,
+            state[ix::PHI],
+            *swung,
+        );
+        *swung = !calm;
         let weight = self.config.mpc.route_weight;
-        let mut out = self.track(state, &route, status, weight, Some(goal))?;
+        let route_goal = RouteGoal { goal, approach };
+        let mut out = self.track(state, &route, status, weight, Some(route_goal))?;
         out.rerouted = rerouted;
         Ok(Some(out))
     }
@@ -803,20 +828,23 @@ impl Controller {
                 path: Arc::new(path),
                 tracker: PathTracker::new(),
                 tight,
+                swung: false,
             })
     }
 
     /// The tracking step of a path or a route, the box at `status` on it,
-    /// `weight` the weight across it; `pose_goal` the goal of a route.
+    /// `weight` the weight across it; `route` the goal of a route and its
+    /// approach this step (`None` for a path).
     fn track(
         &mut self,
         state: &State,
         path: &BoxPath,
         status: PathStatus,
         weight: f64,
-        pose_goal: Option<[f64; 3]>,
+        route: Option<RouteGoal>,
     ) -> Result<StepOutput, ControllerError> {
         self.use_problem(true)?;
+        let pose_goal = route.map(|r| r.goal);
         let (n, dt) = (self.config.mpc.horizon, self.config.mpc.dt);
         let lag_weight = weight * self.config.mpc.path_lag_fraction;
         let run_through = path.finish() == PathFinish::Stop;
@@ -865,12 +893,8 @@ impl Controller {
         let delay = self.delay_periods();
         // A route runs at its cruise speed on the straight; a path at its
         // own speed throughout.
-        let profile = match pose_goal {
-            Some(_) => SpeedProfile::route(
-                path,
-                self.config.route_cruise_speed(),
-                self.config.mpc.route_approach_length,
-            ),
+        let profile = match route {
+            Some(r) => SpeedProfile::route(path, self.config.route_cruise_speed(), r.approach),
             None => SpeedProfile::constant(path),
         };
         // Whether the path is straight is judged once per reference: its
@@ -1256,6 +1280,26 @@ impl SpeedProfile {
     }
 }
 
+/// The goal of a route step and the length of the route's approach this
+/// step ([`route_approach`]).
+#[derive(Debug, Clone, Copy)]
+struct RouteGoal {
+    goal: [f64; 3],
+    approach: f64,
+}
+
+/// The approach of a route this step, and whether the box is still calm:
+/// `configured` (`mpc.route_approach_length`) unless the box, at `status`
+/// on the route with the measured contact angle `phi`, has come within
+/// [`CALM_LOOK`] of the approach calm and has not `swung` since.
+fn route_approach(configured: f64, status: PathStatus, phi: f64, swung: bool) -> (f64, bool) {
+    if swung || status.remaining >= configured + CALM_LOOK {
+        return (configured, !swung);
+    }
+    let calm = status.lateral_error.abs() < CALM_LATERAL && phi.abs() < CALM_PHI;
+    (if calm { 0.0 } else { configured }, calm)
+}
+
 /// Whether `path` is straight at arc length `s`: its direction changes by
 /// less than [`STRAIGHT_TURN`] between [`STRAIGHT_SPAN`] before and after.
 fn straight_at(path: &BoxPath, s: f64) -> bool {
@@ -1584,6 +1628,36 @@ mod tests {
             let speed = constant.speed_at(s, straight_at(&path, s));
             assert!((speed * 0.1 - 0.02).abs() < 1e-12);
         }
+    }
+
+    #[test]
+    fn a_calm_box_near_the_end_of_its_route_needs_no_approach() {
+        let at = |remaining: f64, lateral_error: f64| PathStatus {
+            progress: 1.0,
+            remaining,
+            lateral_error,
+            end_distance: remaining,
+        };
+        let deg = std::f64::consts::PI / 180.0;
+        // Farther out the approach stays, calm or not.
+        assert_eq!(route_approach(0.5, at(1.2, 0.0), 0.0, false), (0.5, true));
+        // Within the look-ahead, calm: none.
+        assert_eq!(
+            route_approach(0.5, at(0.9, 0.01), 2.0 * deg, false),
+            (0.0, true)
+        );
+        assert_eq!(
+            route_approach(0.5, at(0.3, -0.01), -2.0 * deg, false),
+            (0.0, true)
+        );
+        // Off the line, or turned on the robot: the approach, and it stays.
+        assert_eq!(route_approach(0.5, at(0.9, 0.03), 0.0, false), (0.5, false));
+        assert_eq!(
+            route_approach(0.5, at(0.9, 0.0), 5.0 * deg, false),
+            (0.5, false)
+        );
+        assert_eq!(route_approach(0.5, at(0.3, 0.0), 0.0, true), (0.5, false));
+        assert_eq!(route_approach(0.5, at(1.2, 0.0), 0.0, true), (0.5, false));
     }
 
     #[test]

@@ -194,9 +194,11 @@ pub struct MpcSettings {
     pub route_cruise_speed: Option<f64>,
     /// Pose goals with a route: over its last this many metres the box is
     /// brought in at `route_speed` instead of `route_cruise_speed`, so its
-    /// lateral swing has died down when it comes to the goal. Default 0.5
-    /// (0.4 and 0.3 arrived sooner and needed new routes on more draws).
-    /// Range [0, 100].
+    /// lateral swing has died down when it comes to the goal. A box that
+    /// comes within 0.5 m of the approach calm (less than 2 cm off the line,
+    /// |φ| under 4°) runs on at the cruise speed while it stays calm (server
+    /// `controller` module). Default 0.5 (0.4 and 0.3 arrived sooner and
+    /// needed new routes on more draws). Range [0, 100].
     pub route_approach_length: f64,
     /// Pose goals with a route: the weight of the object's squared
     /// distance to the goal at every interval of the plans made with the
