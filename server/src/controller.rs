@@ -124,7 +124,7 @@ const ROUTE_END: f64 = 0.01;
 /// push then arrives in 5.3 s instead of 6.1 on both plants' nominal rows;
 /// on the physics plant's realistic rows the box is never that calm after
 /// a turn or under its pose noise, and nothing changed there (BENCHMARKS.md
-/// section 4, "No approach for a calm box").
+/// section 4, "The model plant against the filing").
 const CALM_LOOK: f64 = 0.5;
 const CALM_LATERAL: f64 = 0.02;
 const CALM_PHI: f64 = 4.0 * std::f64::consts::PI / 180.0;

@@ -209,9 +209,9 @@ pub struct MpcSettings {
     /// tight turn swings wide there, arrives in 9.9 s instead of 13.2 (at
     /// 0.05 m; 10.3 instead of 15.2 at 0.03 m), and on the physics plant
     /// over seven seed sets only goals that had already taken a new route
-    /// moved, by at most 0.2 s (BENCHMARKS.md section 4, "A stage cost
-    /// where the terminal cost finishes"); 0.01 passed that goal beside at
-    /// 0.03 m. Range [0, 10⁶].
+    /// moved, by at most 0.2 s (BENCHMARKS.md section 4, "The model plant
+    /// against the filing"); 0.01 passed that goal beside at 0.03 m.
+    /// Range [0, 10⁶].
     pub route_terminal_weight: f64,
     /// Free pushing (default) or the stable-pushing baseline, which holds
     /// φ and d at their measured values and bounds the curvature as the
