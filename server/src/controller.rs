@@ -128,6 +128,18 @@ const ROUTE_END: f64 = 0.01;
 const CALM_LOOK: f64 = 0.5;
 const CALM_LATERAL: f64 = 0.02;
 const CALM_PHI: f64 = 4.0 * std::f64::consts::PI / 180.0;
+/// A box within [`SLOW_FINISH_LENGTH`] m of its route's end and more than
+/// [`SLOW_FINISH_OFFSET`] of the goal tolerance off the line is brought in
+/// at [`SLOW_FINISH_SPEED`] m/s at most, so that the finish's weights close
+/// the offset before it passes the goal. On a real floor the box swings
+/// across its line (the bumper's friction) and, at 0.03 m, passed 8 of 91
+/// goals of the physics plant's realistic rows 3–4 cm beside, each then
+/// looping round on a new route for about 20 s; slowed this way none did,
+/// for 0.1–0.4 s more on other goals (BENCHMARKS.md section 4, "A slower
+/// finish for a box off its line").
+const SLOW_FINISH_LENGTH: f64 = 0.15;
+const SLOW_FINISH_OFFSET: f64 = 0.73;
+const SLOW_FINISH_SPEED: f64 = 0.08;
 
 /// Observed progress (issue 8): a step is *stalled* when the observed box
 /// has come less than [`STALL_MOTION`] closer to the goal over the last
@@ -320,6 +332,9 @@ pub struct Controller {
     in_flight: std::collections::VecDeque<Command>,
     /// The online delay estimate, with `mpc.estimate_delay`.
     delay_estimator: Option<DelayEstimator>,
+    /// Object distance to the goal that counts as reached, m
+    /// ([`Controller::set_goal_tolerance`]).
+    goal_tolerance: f64,
 }
 
 /// How a pose goal is planned when routes are on
@@ -423,6 +438,7 @@ impl Controller {
             friction,
             in_flight: std::collections::VecDeque::new(),
             delay_estimator: config_estimate.then(|| DelayEstimator::new(prior_delay)),
+            goal_tolerance: freepush_config::SessionSettings::default().goal_tolerance,
         })
     }
 
@@ -516,6 +532,16 @@ impl Controller {
 
     fn templates(&self) -> MutexGuard<'_, Templates> {
         lock(&self.templates)
+    }
+
+    /// Sets the object distance to the goal that counts as reached, m (the
+    /// session's `goal_tolerance`; by default its default): a route's finish
+    /// slows a box that would pass farther than that beside the goal
+    /// ([`SLOW_FINISH_OFFSET`]).
+    pub fn set_goal_tolerance(&mut self, tolerance: f64) -> Result<(), ControllerError> {
+        freepush_model::params::check_range("goal_tolerance", tolerance, 0.001, 10.0)?;
+        self.goal_tolerance = tolerance;
+        Ok(())
     }
 
     /// Changes the per-step wall-clock deadline, ms (must be > 0).
@@ -783,8 +809,14 @@ impl Controller {
             *swung,
         );
         *swung = !calm;
+        let slow = status.remaining < SLOW_FINISH_LENGTH
+            && status.lateral_error.abs() > SLOW_FINISH_OFFSET * self.goal_tolerance;
         let weight = self.config.mpc.route_weight;
-        let route_goal = RouteGoal { goal, approach };
+        let route_goal = RouteGoal {
+            goal,
+            approach,
+            slow,
+        };
         let mut out = self.track(state, &route, status, weight, Some(route_goal))?;
         out.rerouted = rerouted;
         Ok(Some(out))
@@ -894,7 +926,15 @@ impl Controller {
         // A route runs at its cruise speed on the straight; a path at its
         // own speed throughout.
         let profile = match route {
-            Some(r) => SpeedProfile::route(path, self.config.route_cruise_speed(), r.approach),
+            Some(r) => {
+                let profile =
+                    SpeedProfile::route(path, self.config.route_cruise_speed(), r.approach);
+                if r.slow {
+                    profile.at_most(SLOW_FINISH_SPEED)
+                } else {
+                    profile
+                }
+            }
             None => SpeedProfile::constant(path),
         };
         // Whether the path is straight is judged once per reference: its
@@ -1269,6 +1309,15 @@ impl SpeedProfile {
         }
     }
 
+    /// The same, no faster than `limit` anywhere.
+    fn at_most(self, limit: f64) -> Self {
+        Self {
+            speed: self.speed.min(limit),
+            cruise: self.cruise.min(limit),
+            ..self
+        }
+    }
+
     /// The reference's speed at arc length `s`, where the path is
     /// `straight` or not ([`straight_at`]).
     fn speed_at(&self, s: f64, straight: bool) -> f64 {
@@ -1280,12 +1329,14 @@ impl SpeedProfile {
     }
 }
 
-/// The goal of a route step and the length of the route's approach this
-/// step ([`route_approach`]).
+/// The goal of a route step, the length of the route's approach this step
+/// ([`route_approach`]), and whether the box is brought in slowly
+/// ([`SLOW_FINISH_SPEED`]).
 #[derive(Debug, Clone, Copy)]
 struct RouteGoal {
     goal: [f64; 3],
     approach: f64,
+    slow: bool,
 }
 
 /// The approach of a route this step, and whether the box is still calm:
@@ -1658,6 +1709,38 @@ mod tests {
         );
         assert_eq!(route_approach(0.5, at(0.3, 0.0), 0.0, true), (0.5, false));
         assert_eq!(route_approach(0.5, at(1.2, 0.0), 0.0, true), (0.5, false));
+    }
+
+    #[test]
+    fn a_box_off_its_line_at_the_end_of_its_route_is_brought_in_slowly() {
+        // A straight route 0.3 m ahead, then the box 0.1 m from its end and
+        // 3 cm off the line: slowed within 0.03 m of tolerance (3 cm is
+        // more than 0.73 of it), not within the default 0.05 m.
+        let state: State = [0.0; NX];
+        let spacing = |tolerance: f64| -> Vec<f64> {
+            let mut c = Controller::new(Config::default()).unwrap();
+            c.set_goal_tolerance(tolerance).unwrap();
+            let box_at = c.config().model().object_pose(&state);
+            let goal = [box_at[0] + 0.3, box_at[1], 0.0];
+            c.step(&state, goal).unwrap();
+            let mut near = state;
+            near[ix::X] = 0.2;
+            near[ix::Y] = 0.03;
+            c.step(&near, goal).unwrap();
+            let refs = c.solver.problem_mut().references_mut();
+            refs.windows(2)
+                .map(|w| (w[1].point[0] - w[0].point[0]).hypot(w[1].point[1] - w[0].point[1]))
+                .collect()
+        };
+        let slow = spacing(0.03);
+        assert!(slow.iter().all(|&d| (d - 0.008).abs() < 1e-9), "{slow:?}");
+        let approach = spacing(0.05);
+        assert!(
+            approach.iter().all(|&d| (d - 0.02).abs() < 1e-9),
+            "{approach:?}"
+        );
+        let mut c = Controller::new(Config::default()).unwrap();
+        assert!(c.set_goal_tolerance(0.0).is_err());
     }
 
     #[test]

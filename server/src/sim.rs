@@ -258,6 +258,7 @@ pub fn run(
     mut progress: impl FnMut(&StepRecord, f64),
 ) -> Result<RunOutcome, ControllerError> {
     let model = controller.config().model();
+    controller.set_goal_tolerance(limits.tolerance)?;
     controller.reset();
     if scenario.path.is_some() || controller.path().is_some() {
         controller.set_path(scenario.path.clone());

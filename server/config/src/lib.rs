@@ -162,7 +162,9 @@ pub fn json_error(e: serde_path_to_error::Error<serde_json::Error>) -> ParamErro
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct SessionSettings {
     /// Object distance to the goal that counts as reached, m. Default 0.05
-    /// (the benchmarks' success radius). Range [0.001, 10].
+    /// (the benchmarks' success radius). A route's finish slows a box that
+    /// would pass beside the goal by more than this (server `controller`
+    /// module). Range [0.001, 10].
     pub goal_tolerance: f64,
     /// Contact is lost when the robot centre is more than this behind (or
     /// into) the pushed face, or beyond its ends, m. Default 0.05. Range

@@ -660,6 +660,7 @@ impl Pool {
         self: &Arc<Self>,
         session: u64,
         config: freepush_proto::v1::Config,
+        goal_tolerance: f64,
     ) -> Result<Pin, WorkerError> {
         let budget_ms = session_budget_ms(&config);
         let slot = {
@@ -679,7 +680,7 @@ impl Pool {
             lock(&slot.queue).open(session, budget_ms, load);
             slot
         };
-        self.pin(slot, session, config).await
+        self.pin(slot, session, config, Some(goal_tolerance)).await
     }
 
     /// Opens `session` on worker `index` whatever its load (the start-up
@@ -693,7 +694,7 @@ impl Pool {
         let slot = self.slots[index].clone();
         let load = session_load(&config, Instant::now());
         lock(&slot.queue).open(session, session_budget_ms(&config), load);
-        self.pin(slot, session, config).await
+        self.pin(slot, session, config, None).await
     }
 
     /// Sets the mean step time per horizon interval, ms (what the start-up
@@ -703,12 +704,13 @@ impl Pool {
     }
 
     /// Pins `session`, already booked on `slot`'s queue, and opens its
-    /// controller there.
+    /// controller there (with the session's goal tolerance, if given).
     async fn pin(
         self: &Arc<Self>,
         slot: Arc<Slot>,
         session: u64,
         config: freepush_proto::v1::Config,
+        goal_tolerance: Option<f64>,
     ) -> Result<Pin, WorkerError> {
         let (generation, pid) = match lock(&slot.live).as_ref() {
             Some(l) => (l.generation, l.pid),
@@ -726,6 +728,7 @@ impl Pool {
             .call(request::Body::Open(wire::Open {
                 session,
                 config: Some(config),
+                goal_tolerance,
             }))
             .await?
         {
@@ -1131,6 +1134,7 @@ mod tests {
         request::Body::Open(wire::Open {
             session,
             config: None,
+            goal_tolerance: None,
         })
     }
 

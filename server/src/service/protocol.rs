@@ -50,6 +50,9 @@ pub struct Open {
     pub session: u64,
     #[prost(message, optional, tag = "2")]
     pub config: Option<pb::Config>,
+    /// The session's goal tolerance, m (unset: the default).
+    #[prost(double, optional, tag = "3")]
+    pub goal_tolerance: Option<f64>,
 }
 
 #[derive(Clone, PartialEq, prost::Message)]

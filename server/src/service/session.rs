@@ -196,7 +196,8 @@ pub async fn run(
 
     let id = NEXT_SESSION.fetch_add(1, Ordering::Relaxed);
     let config = convert::config_to_proto(&setup.config);
-    let mut pin = match ctx.pool.open_session(id, config).await {
+    let tolerance = setup.settings.goal_tolerance;
+    let mut pin = match ctx.pool.open_session(id, config, tolerance).await {
         Ok(p) => p,
         Err(e @ super::pool::WorkerError::AtCapacity(_)) => {
             ctx.stats.session_refused_at_capacity();

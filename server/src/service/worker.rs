@@ -154,6 +154,15 @@ impl Worker {
                 format!("creating the controller: {e}"),
             )
         })?;
+        if let Some(t) = o.goal_tolerance {
+            controller
+                .set_goal_tolerance(t)
+                .map_err(|e| wire::Failure {
+                    kind: FailureKind::InvalidArgument as i32,
+                    message: e.to_string(),
+                    field: "goal_tolerance".into(),
+                })?;
+        }
         if let Some(i) = self.templates.iter().position(|(c, _)| *c == key) {
             controller.share_templates(self.templates.remove(i).1);
         } else if self.templates.len() == TEMPLATE_CONFIGS {
@@ -379,6 +388,7 @@ mod tests {
         w.open(wire::Open {
             session: 1,
             config: Some(config.to_proto()),
+            goal_tolerance: None,
         })
         .unwrap();
         w
@@ -433,6 +443,7 @@ mod tests {
             w.open(wire::Open {
                 session,
                 config: Some(config.to_proto()),
+                goal_tolerance: None,
             })
             .unwrap();
         }
