@@ -544,6 +544,11 @@ impl Controller {
         Ok(())
     }
 
+    /// The object distance to the goal that counts as reached, m.
+    pub fn goal_tolerance(&self) -> f64 {
+        self.goal_tolerance
+    }
+
     /// Changes the per-step wall-clock deadline, ms (must be > 0).
     pub fn set_deadline_ms(&mut self, ms: f64) -> Result<(), ControllerError> {
         freepush_model::params::check_positive("mpc.deadline_ms", ms)?;

@@ -450,4 +450,26 @@ mod tests {
         assert!(Arc::ptr_eq(&w.sessions[&1].templates_handle(), &seeded));
         assert!(!Arc::ptr_eq(&w.sessions[&2].templates_handle(), &seeded));
     }
+
+    #[test]
+    fn a_session_opens_with_its_goal_tolerance() {
+        let mut w = Worker {
+            sessions: HashMap::new(),
+            templates: Vec::new(),
+        };
+        let open = |session, goal_tolerance| wire::Open {
+            session,
+            config: Some(Config::default().to_proto()),
+            goal_tolerance,
+        };
+        w.open(open(1, Some(0.03))).unwrap();
+        w.open(open(2, None)).unwrap();
+        assert_eq!(w.sessions[&1].goal_tolerance(), 0.03);
+        let default = freepush_config::SessionSettings::default().goal_tolerance;
+        assert_eq!(w.sessions[&2].goal_tolerance(), default);
+        let e = w.open(open(3, Some(0.0))).unwrap_err();
+        assert_eq!(e.field, "goal_tolerance");
+        assert_eq!(e.kind, FailureKind::InvalidArgument as i32);
+        assert!(!w.sessions.contains_key(&3));
+    }
 }
