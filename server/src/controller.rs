@@ -123,7 +123,8 @@ const ROUTE_END: f64 = 0.01;
 /// longer calm; from then on the route keeps its approach. The straight
 /// push then arrives in 5.3 s instead of 6.1 on both plants' nominal rows;
 /// on the physics plant's realistic rows the box is never that calm after
-/// a turn or under its pose noise, and nothing changed there (BENCHMARKS.md
+/// a turn or under its pose noise, and no goal moved there by more than
+/// 0.2 s (BENCHMARKS.md
 /// section 4, "The model plant against the filing").
 const CALM_LOOK: f64 = 0.5;
 const CALM_LATERAL: f64 = 0.02;
