@@ -540,7 +540,12 @@ impl Controller {
     /// slows a box that would pass farther than that beside the goal
     /// ([`SLOW_FINISH_OFFSET`]).
     pub fn set_goal_tolerance(&mut self, tolerance: f64) -> Result<(), ControllerError> {
-        freepush_model::params::check_range("goal_tolerance", tolerance, 0.001, 10.0)?;
+        // The session settings' own range.
+        freepush_config::SessionSettings {
+            goal_tolerance: tolerance,
+            ..Default::default()
+        }
+        .validate()?;
         self.goal_tolerance = tolerance;
         Ok(())
     }
