@@ -2,7 +2,9 @@
 # freepush developer entry point. Installs what it needs when missing.
 #   ./dev.sh demo    closed-loop push demo through the gRPC server
 #   ./dev.sh test    the whole test suite (format, lints, unit, end-to-end, Python client, container)
+#   ./dev.sh check   the fast local tier: format, lints, unit tests (no servers, no container)
 #   ./dev.sh bench   closed-loop MPC benchmark (freepush-server bench)
+#   ./dev.sh report  regenerate BENCHMARKS.md's measured tables (server/benches/report.py)
 set -euo pipefail
 cd "$(dirname "$0")"
 
@@ -83,12 +85,25 @@ case "$cmd" in
          END { printf "suite: %d passed, %d failed, %d skipped\n", p, f, s; exit (p == 0 || f > 0) }' "$log_file" || rc=1
     exit $rc
     ;;
+  check)
+    ensure_apt; ensure_rust
+    log "cargo fmt --check"
+    cargo fmt --all -- --check
+    log "cargo clippy"
+    cargo clippy --workspace --all-targets -- -D warnings
+    log "unit tests (release; the end-to-end tests are in ./dev.sh test)"
+    cargo test --release --workspace --lib --bins
+    ;;
   bench)
     ensure_apt; ensure_rust; build_release
     exec target/release/freepush-server bench "$@"
     ;;
+  report)
+    ensure_apt; ensure_rust; build_release
+    exec python3 server/benches/report.py "$@"
+    ;;
   *)
-    echo "usage: ./dev.sh demo|test|bench [args]" >&2
+    echo "usage: ./dev.sh demo|test|check|bench|report [args]" >&2
     exit 2
     ;;
 esac

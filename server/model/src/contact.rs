@@ -45,7 +45,7 @@ pub enum RateSource {
 /// (1 would be the raw difference). 0.5 halves the noise a pose's jitter
 /// puts into `φ̇, ḋ` at one period of lag; on the physics plant with 2 mm /
 /// 0.5° pose noise it took the solver from 5-7 to 3-5 iterations a step and
-/// reached 9 of 13 goals against 8 (BENCHMARKS.md section 4).
+/// reached 9 of 13 goals against 8 (docs/decisions/rate-filter.md).
 pub const RATE_FILTER_GAIN: f64 = 0.5;
 
 /// Wraps an angle to `(-π, π]`.

@@ -1,6 +1,6 @@
 //! The independent check of the contact dynamics: Newton–Euler equations of
 //! the object with the push force as a Lagrange multiplier and the contact
-//! constraint differentiated twice (MODEL.md section 4, paper eq. 4-7).
+//! constraint differentiated twice (docs/model.md section 4, paper eq. 4-7).
 //!
 //! This is deliberately written from scratch, not from the GCM code, so that
 //! agreement between the two is evidence that both are right.

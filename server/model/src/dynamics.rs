@@ -1,8 +1,8 @@
-//! The free-pushing dynamics in generalized coordinates (MODEL.md section 4),
+//! The free-pushing dynamics in generalized coordinates (docs/model.md section 4),
 //! written once, generic over the scalar type, so that the same code gives
 //! values (`f64`) and exact first and second derivatives (`num-dual` types).
 //!
-//! Beyond MODEL.md, the contact may have friction (`ObjectParams::contact_mu`,
+//! Beyond the paper, the contact may have friction (`ObjectParams::contact_mu`,
 //! default 0, the paper's frictionless contact). The robot's rim at the
 //! contact slides along the face at `v_slip = ḋ - r_r φ̇` relative to the
 //! object (its centre moves at ḋ along the face, and it turns at -φ̇
@@ -162,7 +162,7 @@ impl Model {
         }
     }
 
-    /// Ground friction wrench `[f_x, f_y, τ]` on the object (MODEL.md section 3).
+    /// Ground friction wrench `[f_x, f_y, τ]` on the object (docs/model.md section 3).
     fn friction<T: Scalar>(&self, k: &Kinematics<T>) -> [T; 3] {
         let hw = self.object.depth / 2.0;
         let hl = self.object.width / 2.0;

@@ -49,7 +49,7 @@ impl Model {
 
     /// The plant under a velocity command: the robot's velocity loop
     /// applies the constant accelerations that reach `(v, ω)` at the end of
-    /// the period (MODEL.md section 5), integrated with `substeps` RK4 steps.
+    /// the period (docs/model.md section 5), integrated with `substeps` RK4 steps.
     pub fn track_velocity(&self, x: &State, v: f64, omega: f64, dt: f64, substeps: usize) -> State {
         let u: Control = [(v - x[3]) / dt, (omega - x[4]) / dt];
         self.rk4(x, &u, dt, substeps)

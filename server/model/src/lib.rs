@@ -1,5 +1,5 @@
 //! The free-pushing contact model of Tang, Wisse & Pan (RA-L 2024) as
-//! specified in MODEL.md: robot and object parameters, the dynamics in
+//! specified in docs/model.md: robot and object parameters, the dynamics in
 //! generalized coordinates, the independent DAE form used to check them,
 //! integrators, exact derivatives, and conversion from measured poses.
 //!

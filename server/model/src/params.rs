@@ -1,5 +1,5 @@
 //! Physical parameters of the robot and the pushed object, with the paper's
-//! test setup as defaults (MODEL.md section 6) and checked ranges.
+//! test setup as defaults (docs/model.md section 6) and checked ranges.
 
 use serde::{Deserialize, Serialize};
 
@@ -157,7 +157,7 @@ pub struct ObjectParams {
     /// Ground friction coefficient μ_g. Default 0.4.
     pub mu: f64,
     /// Steepness k of the friction sigmoid, s/m. Default 3, chosen on the
-    /// physics plant (BENCHMARKS.md section 4): with the paper's k = 1 the
+    /// physics plant (docs/decisions/friction-steepness.md): with the paper's k = 1 the
     /// model box coasts on after a push that a real floor stops at once
     /// (at 0.1 m/s the sigmoid gives 5 % of Coulomb friction, at k = 3
     /// 15 %), and the realistic rows missed four of thirteen goals by
@@ -167,14 +167,14 @@ pub struct ObjectParams {
     /// Friction law. Default `tanh` (the paper's).
     pub friction_model: FrictionModel,
     /// Coulomb friction coefficient μ_c between the robot and the pushed
-    /// face (an extension of MODEL.md, derived in the `dynamics` module):
-    /// the robot sliding or turning along the face drags the box with
-    /// `μ_c f_n` along it, smoothed by `tanh(k_c v / 2)` of the slip speed.
-    /// Default 0, the paper's frictionless contact: on the physics plant
-    /// (bumper μ 0.1), 0.05 removed the realistic rows' new routes but cost
-    /// the S-curve its finish (BENCHMARKS.md section 4, "Robot-face
-    /// friction"). Range [0, 1], and at most `sqrt(8 I / (m depth²))`
-    /// (see `validate`).
+    /// face (an extension of the paper, docs/model.md section 8, derived in
+    /// the `dynamics` module): the robot sliding or turning along the face
+    /// drags the box with `μ_c f_n` along it, smoothed by `tanh(k_c v / 2)`
+    /// of the slip speed. Default 0, the paper's frictionless contact: on
+    /// the physics plant (bumper μ 0.1), 0.05 removed the realistic rows'
+    /// new routes but cost the S-curve its finish
+    /// (docs/decisions/contact-friction.md). Range [0, 1], and at most
+    /// `sqrt(8 I / (m depth²))` (see `validate`).
     pub contact_mu: f64,
     /// Steepness k_c of the contact friction's smoothing, s/m. Default 40:
     /// at the slip speeds of a push (2-8 cm/s) it gives 40-90 % of

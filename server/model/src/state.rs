@@ -1,4 +1,4 @@
-//! State and control layout (MODEL.md section 2).
+//! State and control layout (docs/model.md section 2).
 
 /// Number of states: `[x_r, y_r, θ_r, v_r, ω_r, φ, d, φ̇, ḋ]`.
 pub const NX: usize = 9;

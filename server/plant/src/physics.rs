@@ -3,7 +3,7 @@
 //! gravity on a static floor with Coulomb friction.
 //!
 //! It shares nothing with the controller's model but the parameter structs
-//! and the geometry conventions of MODEL.md (robot pose, object pose, the
+//! and the geometry conventions of docs/model.md (robot pose, object pose, the
 //! pushed face at object-frame `x = -depth/2`); the model is used only to
 //! lay out the initial scene from a model state.
 //!
