@@ -43,7 +43,10 @@ pub mod local_server;
 pub mod session;
 pub mod svg;
 
-pub use client::{connect, normalize_address, Client, ConnectOptions, DEFAULT_ADDRESS};
+pub use client::{
+    connect, normalize_address, AuthorizedChannel, Client, ConnectOptions, TlsOptions, Token,
+    DEFAULT_ADDRESS,
+};
 pub use error::{Error, Result};
 pub use freepush_proto::v1 as pb;
 pub use session::{Session, SessionReceiver, SessionSender};

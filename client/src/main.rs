@@ -19,7 +19,9 @@ use clap::{Args, Parser, Subcommand};
 use freepush_client::closed_loop::{self, LoopOptions};
 use freepush_client::config::{self, SessionConfigBuilder};
 use freepush_client::local_server::{locate_server, LocalServer, LocalServerOptions};
-use freepush_client::{connect, json, load, pb, ConnectOptions, Error, ServingStatus};
+use freepush_client::{
+    connect, json, load, pb, ConnectOptions, Error, ServingStatus, TlsOptions, Token,
+};
 use freepush_plant::{relative_goal, PlantKind, PlantSettings};
 use freepush_proto::latency::brief;
 use serde::Deserialize;
@@ -43,15 +45,60 @@ struct Conn {
     /// Connection retries after the first attempt.
     #[arg(long)]
     retries: Option<u32>,
+    /// TLS: trust the server's certificate if this CA (PEM) signed it
+    /// (makes an address without a scheme https://). An https:// address
+    /// without it trusts the system's roots.
+    #[arg(long, env = "FREEPUSH_CLIENT_TLS_CA")]
+    tls_ca: Option<PathBuf>,
+    /// Mutual TLS: this client's certificate (PEM); needs --tls-key.
+    #[arg(long, env = "FREEPUSH_CLIENT_TLS_CERT", requires = "tls_key")]
+    tls_cert: Option<PathBuf>,
+    /// The key of --tls-cert (PEM).
+    #[arg(long, env = "FREEPUSH_CLIENT_TLS_KEY", requires = "tls_cert")]
+    tls_key: Option<PathBuf>,
+    /// The name the server's certificate must carry, when it is not the
+    /// address's host.
+    #[arg(long, env = "FREEPUSH_CLIENT_TLS_DOMAIN")]
+    tls_domain: Option<String>,
+    /// Bearer token for a server with --auth-token-file (prefer the
+    /// environment variable or --token-file: a flag shows in `ps`).
+    #[arg(
+        long,
+        env = "FREEPUSH_CLIENT_TOKEN",
+        hide_env_values = true,
+        conflicts_with = "token_file"
+    )]
+    token: Option<String>,
+    /// File whose first line is the bearer token.
+    #[arg(long, env = "FREEPUSH_CLIENT_TOKEN_FILE")]
+    token_file: Option<PathBuf>,
 }
 
 impl Conn {
-    fn options(&self, default_retries: u32) -> ConnectOptions {
-        ConnectOptions {
+    fn options(&self, default_retries: u32) -> Result<ConnectOptions, Failure> {
+        let tls = if self.tls_ca.is_some() || self.tls_cert.is_some() || self.tls_domain.is_some() {
+            let mut tls = TlsOptions::from_files(
+                self.tls_ca.as_deref(),
+                self.tls_cert.as_deref(),
+                self.tls_key.as_deref(),
+            )?;
+            tls.domain = self.tls_domain.clone();
+            Some(tls)
+        } else {
+            None
+        };
+        let token = match (&self.token, &self.token_file) {
+            (Some(t), _) => Some(Token::new(t)?),
+            (None, Some(path)) => Some(Token::from_file(path)?),
+            (None, None) => None,
+        };
+        Ok(ConnectOptions {
             timeout: Duration::from_secs_f64(self.connect_timeout_s),
             retries: self.retries.unwrap_or(default_retries),
+            tls,
+            token,
             ..Default::default()
-        }
+        })
     }
 }
 
@@ -349,7 +396,7 @@ async fn demo(
     quiet: bool,
     conn: Conn,
 ) -> Result<bool, Failure> {
-    let client = connect(&address, conn.options(3)).await?;
+    let client = connect(&address, conn.options(3)?).await?;
     let c = config::effective(&config)?;
     let model = c.model();
     let dt = c.mpc.dt;
@@ -551,7 +598,7 @@ async fn simulate(server: String, conn: Conn) -> Result<bool, Failure> {
             .mpc
             .dt,
     );
-    let client = connect(&server, conn.options(3)).await?;
+    let client = connect(&server, conn.options(3)?).await?;
     let reply = client
         .simulate(pb::SimulateRequest {
             config: Some(config),
@@ -637,14 +684,14 @@ async fn run(command: Command, local: Option<String>) -> Result<bool, Failure> {
                 y: g[1],
                 theta: g[2],
             };
-            let client = connect(&server, conn.options(3)).await?;
+            let client = connect(&server, conn.options(3)?).await?;
             let reply = client.plan_from(config, &state, g).await?;
             print_json(&json::plan_reply(&reply))?;
             Ok(true)
         }
         Command::Simulate { server, conn } => simulate(server, conn).await,
         Command::Stats { server, conn } => {
-            let client = connect(&server, conn.options(3)).await?;
+            let client = connect(&server, conn.options(3)?).await?;
             print_json(&json::stats_reply(&client.stats().await?))?;
             Ok(true)
         }
@@ -653,7 +700,7 @@ async fn run(command: Command, local: Option<String>) -> Result<bool, Failure> {
             service,
             conn,
         } => {
-            let client = connect(&server, conn.options(0)).await?;
+            let client = connect(&server, conn.options(0)?).await?;
             let status = tokio::time::timeout(
                 Duration::from_secs_f64(conn.connect_timeout_s),
                 client.health(&service),
@@ -682,7 +729,7 @@ async fn run(command: Command, local: Option<String>) -> Result<bool, Failure> {
                 )));
             }
             let config = load_config(config.as_ref())?;
-            let client = connect(&address, conn.options(3)).await?;
+            let client = connect(&address, conn.options(3)?).await?;
             let report = load::run(
                 &client,
                 load::LoadOptions {

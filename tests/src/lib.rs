@@ -33,6 +33,8 @@ use tokio::sync::mpsc;
 use tokio_stream::wrappers::ReceiverStream;
 use tonic::transport::Channel;
 
+pub mod pki;
+
 /// `target/<profile>/`, the directory of the workspace's binaries.
 pub fn bin_dir() -> PathBuf {
     let exe = std::env::current_exe().expect("current_exe");
@@ -195,6 +197,12 @@ impl Server {
 
     pub fn port(&self) -> u16 {
         self.port
+    }
+
+    /// `https://localhost:PORT`, for a server started with TLS
+    /// ([`pki::Pki::serve_flags`]).
+    pub fn https_address(&self) -> String {
+        format!("https://localhost:{}", self.port)
     }
 
     pub fn pid(&self) -> u32 {

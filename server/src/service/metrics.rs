@@ -8,8 +8,8 @@ use axum::extract::State;
 use axum::http::{header, HeaderValue, StatusCode};
 use axum::response::{IntoResponse, Response};
 use axum::routing::get;
+use axum::serve::Listener;
 use axum::Router;
-use tokio::net::TcpListener;
 
 /// The content type of the Prometheus text format.
 const PROMETHEUS_TEXT: &str = "text/plain; version=0.0.4; charset=utf-8";
@@ -19,12 +19,17 @@ pub(super) trait Render: Fn() -> String + Clone + Send + Sync + 'static {}
 impl<F: Fn() -> String + Clone + Send + Sync + 'static> Render for F {}
 
 /// Serves `render()` on `GET /metrics` until `stop` resolves, then lets the
-/// scrapes under way finish.
-pub(super) async fn serve(
-    listener: TcpListener,
+/// scrapes under way finish. `listener` is a TCP one, or TLS
+/// ([`super::tls::Listener`]).
+pub(super) async fn serve<L>(
+    listener: L,
     render: impl Render,
     stop: impl Future<Output = ()> + Send + 'static,
-) -> std::io::Result<()> {
+) -> std::io::Result<()>
+where
+    L: Listener,
+    L::Addr: std::fmt::Debug,
+{
     axum::serve(listener, router(render))
         .with_graceful_shutdown(stop)
         .await

@@ -9,20 +9,24 @@
 //! configured, if admission control finds room for it on a worker
 //! (`capacity`). Health (`grpc.health.v1`) and reflection (v1 and v1alpha) are
 //! served beside it, and Prometheus text on `--metrics-listen` (`metrics`).
+//! TLS (`tls`) and bearer tokens (`auth`) guard them as `security` says.
 //!
 //! This module holds the service itself (`Shared` and the `FreePush`
 //! methods); `serve` runs the process around it: options,
 //! logging, binding, the worker pool, signals, drain and shutdown.
 
+mod auth;
 mod calibrate;
 mod capacity;
 pub mod convert;
 mod metrics;
 mod pool;
 pub mod protocol;
+mod security;
 mod serve;
 mod session;
 mod stats;
+mod tls;
 mod worker;
 
 use std::pin::Pin as StdPin;
@@ -41,6 +45,7 @@ use pool::Pool;
 use protocol::{request, response};
 use stats::{Stats, StepRecord};
 
+pub use security::SecurityArgs;
 pub use serve::{serve, LogFormat, ServeArgs};
 pub use worker::worker_main;
 // For `worker`, which logs as its front told it through the env.

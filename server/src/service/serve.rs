@@ -6,6 +6,9 @@
 //! open streams may go on for `--drain-timeout-s` (a second signal cuts that
 //! short), then they are ended with UNAVAILABLE. Then the gRPC and metrics
 //! servers stop and the workers are shut down.
+//!
+//! Who may connect (TLS, tokens, the refusal to serve a network open by
+//! accident) is [`super::security`]'s; SIGHUP re-reads the token file.
 
 use std::io::Write;
 use std::net::SocketAddr;
@@ -15,11 +18,16 @@ use std::time::Duration;
 use tokio::net::TcpListener;
 use tokio::sync::watch;
 use tokio::task::JoinHandle;
+use tokio_stream::wrappers::ReceiverStream;
+use tokio_stream::StreamExt;
+use tonic::service::interceptor::InterceptedService;
 
+use super::auth::{Authenticate, TokenFile};
 use super::convert::ProtoDefaults;
 use super::pool::Pool;
+use super::security::{Security, SecurityArgs};
 use super::stats::Stats;
-use super::{grpc_service, metrics, Shared, SERVICE_NAME};
+use super::{grpc_service, metrics, tls, Shared, SERVICE_NAME};
 use crate::error::CliError;
 
 #[derive(clap::ValueEnum, Debug, Clone, Copy, PartialEq, Eq, Default)]
@@ -84,6 +92,8 @@ pub struct ServeArgs {
     /// configuration has converged).
     #[arg(long, env = "FREEPUSH_NO_SEED_TEMPLATES")]
     pub no_seed_templates: bool,
+    #[command(flatten)]
+    pub security: SecurityArgs,
 }
 
 impl ServeArgs {
@@ -111,7 +121,7 @@ impl ServeArgs {
                 self.drain_timeout_s
             )));
         }
-        Ok(())
+        self.security.check()
     }
 
     /// `--drain-timeout-s` (checked finite and >= 0); too long for a
@@ -174,6 +184,7 @@ fn worker_env(args: &ServeArgs) -> Vec<(String, String)> {
 pub fn serve(args: ServeArgs) -> Result<(), CliError> {
     args.check()?;
     init_logging(&args.log_level, args.log_format)?;
+    args.security.check_exposure(&args.listen)?;
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .enable_all()
         .thread_name("freepush-front")
@@ -217,13 +228,15 @@ async fn stopped(mut stop: watch::Receiver<bool>) {
 }
 
 async fn run(args: ServeArgs) -> Result<(), CliError> {
+    let metrics_listen = args.metrics_listen.as_deref().filter(|a| !a.is_empty());
+    let security = args.security.load(metrics_listen)?;
     let listener = TcpListener::bind(&args.listen)
         .await
         .map_err(|e| runtime_error(&format!("binding {}", args.listen), &e))?;
     let addr = listener
         .local_addr()
         .map_err(|e| runtime_error("reading the bound address", &e))?;
-    let metrics_listener = match args.metrics_listen.as_deref().filter(|a| !a.is_empty()) {
+    let metrics_listener = match metrics_listen {
         None => None,
         Some(a) => Some(
             TcpListener::bind(a)
@@ -257,15 +270,20 @@ async fn run(args: ServeArgs) -> Result<(), CliError> {
         args.max_sessions as usize,
     ));
 
+    // Installed before the listening line: from then on a SIGHUP reloads.
+    if let Some(tokens) = &security.tokens {
+        reload_on_sighup(tokens.clone())?;
+    }
     let (stop_tx, stop_rx) = watch::channel(false);
     let (health, mut server) = start_grpc(
         listener,
         &shared,
+        &security,
         args.max_message_bytes as usize,
         stop_rx.clone(),
     )
     .await?;
-    let metrics = metrics_listener.map(|l| start_metrics(l, &shared, stop_rx));
+    let metrics = metrics_listener.map(|l| start_metrics(l, &shared, &security, stop_rx));
 
     tracing::info!(
         address = %addr,
@@ -274,6 +292,9 @@ async fn run(args: ServeArgs) -> Result<(), CliError> {
         max_sessions = args.max_sessions,
         target_utilisation = args.target_utilisation,
         default_deadline_ms = args.default_deadline_ms,
+        tls = security.grpc_tls.is_some(),
+        client_certificates = args.security.tls_client_ca.is_some(),
+        tokens = security.tokens.as_ref().map_or(0, |t| t.tokens().len()),
         "freepush-server ready"
     );
     {
@@ -325,10 +346,42 @@ async fn run(args: ServeArgs) -> Result<(), CliError> {
 type Health = tonic_health::server::HealthReporter;
 type ServerTask = JoinHandle<Result<(), tonic::transport::Error>>;
 
-/// Serves FreePush, health and reflection on `listener` until `stop`.
+/// Re-reads the token file at each SIGHUP; a file that cannot be read or
+/// is invalid leaves the previous tokens in force. Open sessions go on.
+fn reload_on_sighup(tokens: Arc<TokenFile>) -> Result<(), CliError> {
+    #[cfg(unix)]
+    {
+        use tokio::signal::unix::{signal, SignalKind};
+        let mut hangup = signal(SignalKind::hangup())
+            .map_err(|e| runtime_error("installing the SIGHUP handler", &e))?;
+        tokio::spawn(async move {
+            while hangup.recv().await.is_some() {
+                match tokens.reload() {
+                    Ok(n) => tracing::info!(
+                        file = %tokens.path().display(),
+                        tokens = n,
+                        "SIGHUP: reloaded the token file"
+                    ),
+                    Err(e) => tracing::error!(
+                        error = %e,
+                        "SIGHUP: the token file was not reloaded; the previous tokens stay"
+                    ),
+                }
+            }
+        });
+    }
+    #[cfg(not(unix))]
+    let _ = tokens;
+    Ok(())
+}
+
+/// Serves FreePush, health and reflection on `listener` until `stop`, over
+/// TLS if `security` says so; every service but health behind the token
+/// check when there are tokens.
 async fn start_grpc(
     listener: TcpListener,
     shared: &Arc<Shared>,
+    security: &Security,
     max_message_bytes: usize,
     stop: watch::Receiver<bool>,
 ) -> Result<(Health, ServerTask), CliError> {
@@ -348,30 +401,67 @@ async fn start_grpc(
         .build_v1alpha()
         .map_err(|e| runtime_error("building reflection", &e))?;
 
-    let incoming = tonic::transport::server::TcpIncoming::from(listener).with_nodelay(Some(true));
-    let server = tonic::transport::Server::builder()
-        .add_service(health_service)
-        .add_service(reflection_v1)
-        .add_service(reflection_v1alpha)
-        .add_service(grpc_service(shared.clone(), max_message_bytes))
-        .serve_with_incoming_shutdown(incoming, stopped(stop));
-    Ok((health, tokio::spawn(server)))
+    let freepush = grpc_service(shared.clone(), max_message_bytes);
+    let mut builder = tonic::transport::Server::builder();
+    let router = builder.add_service(health_service);
+    let router = match &security.tokens {
+        None => router
+            .add_service(reflection_v1)
+            .add_service(reflection_v1alpha)
+            .add_service(freepush),
+        Some(tokens) => {
+            let auth = Authenticate(tokens.clone());
+            router
+                .add_service(InterceptedService::new(reflection_v1, auth.clone()))
+                .add_service(InterceptedService::new(reflection_v1alpha, auth.clone()))
+                .add_service(InterceptedService::new(freepush, auth))
+        }
+    };
+    let task = match &security.grpc_tls {
+        None => {
+            let incoming =
+                tonic::transport::server::TcpIncoming::from(listener).with_nodelay(Some(true));
+            tokio::spawn(router.serve_with_incoming_shutdown(incoming, stopped(stop)))
+        }
+        Some(config) => {
+            let accepted =
+                tls::accept(listener, config.clone(), security.handshake_timeout, "grpc");
+            let incoming = ReceiverStream::new(accepted).map(|(io, _)| Ok::<_, std::io::Error>(io));
+            tokio::spawn(router.serve_with_incoming_shutdown(incoming, stopped(stop)))
+        }
+    };
+    Ok((health, task))
 }
 
 /// Serves `GET /metrics` on `listener` until `stop`.
+/// Over TLS when `security` has a configuration for it.
 fn start_metrics(
     listener: TcpListener,
     shared: &Arc<Shared>,
+    security: &Security,
     stop: watch::Receiver<bool>,
 ) -> JoinHandle<std::io::Result<()>> {
     let addr: Option<SocketAddr> = listener.local_addr().ok();
-    tracing::info!(address = ?addr, "Prometheus metrics on /metrics");
+    let tls = security.metrics_tls.is_some();
+    tracing::info!(address = ?addr, tls, "Prometheus metrics on /metrics");
     let shared = shared.clone();
-    tokio::spawn(metrics::serve(
-        listener,
-        move || shared.prometheus(),
-        stopped(stop),
-    ))
+    let render = move || shared.prometheus();
+    match (&security.metrics_tls, addr) {
+        (Some(config), Some(local)) => {
+            let accepted = tls::accept(
+                listener,
+                config.clone(),
+                security.handshake_timeout,
+                "metrics",
+            );
+            tokio::spawn(metrics::serve(
+                tls::Listener { accepted, local },
+                render,
+                stopped(stop),
+            ))
+        }
+        _ => tokio::spawn(metrics::serve(listener, render, stopped(stop))),
+    }
 }
 
 /// Refuses new sessions, reports NOT_SERVING and lets the open streams end:
