@@ -6,10 +6,16 @@ for opening control :class:`~freepush.session.Session` streams.
 A client owns one gRPC channel (one HTTP/2 connection that every call and
 stream shares, re-dialled by gRPC after it drops). It is safe to use from
 several threads; a session is not (see :class:`~freepush.session.Session`).
+
+A secured server takes TLS (``ca``, and ``cert`` with ``key`` for mutual
+TLS) and a bearer token (``token``): :func:`connect` puts them on the
+channel, so every call, stream and reconnect carries them.
 """
 
 from __future__ import annotations
 
+import collections
+import os
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -42,6 +48,7 @@ HEALTH_CHECK_METHOD = "/grpc.health.v1.Health/Check"
 R = TypeVar("R")
 
 
+
 @dataclass(frozen=True)
 class ConnectOptions:
     """How to reach the server.
@@ -68,20 +75,100 @@ class ConnectOptions:
 
 
 def normalize_address(address: str) -> str:
-    """The gRPC target of ``address``: ``http://host:port`` and ``host:port``
-    both give ``host:port``; TLS (``https://``) is refused."""
+    """The gRPC target of ``address``: ``http://host:port``,
+    ``https://host:port`` and ``host:port`` all give ``host:port`` (see
+    :func:`wants_tls` for the scheme)."""
     address = address.strip()
-    if address.startswith("https://"):
-        raise FreepushError(
-            grpc.StatusCode.INVALID_ARGUMENT,
-            f"invalid server address {address!r}: TLS is not supported; use http://",
-        )
-    if address.startswith("http://"):
-        address = address[len("http://") :]
+    for scheme in ("http://", "https://"):
+        if address.startswith(scheme):
+            address = address[len(scheme) :]
     address = address.rstrip("/")
     if not address:
         raise FreepushError(grpc.StatusCode.INVALID_ARGUMENT, "empty server address")
     return address
+
+
+def wants_tls(address: str, tls_options: bool) -> bool:
+    """Whether to talk TLS to ``address``: an ``https://`` one, or one
+    without a scheme when TLS options are given. TLS options with an
+    ``http://`` address are refused."""
+    address = address.strip()
+    if address.startswith("https://"):
+        return True
+    if address.startswith("http://"):
+        if tls_options:
+            raise FreepushError(
+                grpc.StatusCode.INVALID_ARGUMENT,
+                f"TLS options were given for the plain-text address {address!r}: use https://",
+            )
+        return False
+    return tls_options
+
+
+def _pem(source: str | os.PathLike[str] | bytes | None, what: str) -> bytes | None:
+    if source is None or isinstance(source, bytes):
+        return source
+    try:
+        with open(source, "rb") as f:
+            return f.read()
+    except OSError as e:
+        raise FreepushError(
+            grpc.StatusCode.INVALID_ARGUMENT, f"reading the {what} {source}: {e}"
+        ) from None
+
+
+class _CallDetails(
+    collections.namedtuple(
+        "_CallDetails",
+        ("method", "timeout", "metadata", "credentials", "wait_for_ready", "compression"),
+    ),
+    grpc.ClientCallDetails,
+):
+    pass
+
+
+class _Bearer(
+    grpc.UnaryUnaryClientInterceptor,
+    grpc.UnaryStreamClientInterceptor,
+    grpc.StreamUnaryClientInterceptor,
+    grpc.StreamStreamClientInterceptor,
+):
+    """Adds ``authorization: Bearer <token>`` to every call."""
+
+    def __init__(self, token: str) -> None:
+        token = token.strip()
+        if not token or not all(33 <= ord(c) <= 126 for c in token):
+            raise FreepushError(
+                grpc.StatusCode.INVALID_ARGUMENT,
+                "a token is non-empty printable ASCII without spaces",
+            )
+        self._header = ("authorization", f"Bearer {token}")
+
+    def __repr__(self) -> str:
+        return "_Bearer(..)"
+
+    def _details(self, d: grpc.ClientCallDetails) -> _CallDetails:
+        metadata = [*(d.metadata or ()), self._header]
+        return _CallDetails(
+            d.method,
+            d.timeout,
+            metadata,
+            d.credentials,
+            getattr(d, "wait_for_ready", None),
+            getattr(d, "compression", None),
+        )
+
+    def intercept_unary_unary(self, continuation: Any, details: Any, request: Any) -> Any:
+        return continuation(self._details(details), request)
+
+    def intercept_unary_stream(self, continuation: Any, details: Any, request: Any) -> Any:
+        return continuation(self._details(details), request)
+
+    def intercept_stream_unary(self, continuation: Any, details: Any, requests: Any) -> Any:
+        return continuation(self._details(details), requests)
+
+    def intercept_stream_stream(self, continuation: Any, details: Any, requests: Any) -> Any:
+        return continuation(self._details(details), requests)
 
 
 def connect(
@@ -91,37 +178,67 @@ def connect(
     retries: int = 3,
     backoff: float = 0.2,
     max_message_bytes: int = 64 << 20,
+    ca: str | os.PathLike[str] | bytes | None = None,
+    cert: str | os.PathLike[str] | bytes | None = None,
+    key: str | os.PathLike[str] | bytes | None = None,
+    server_name: str | None = None,
+    token: str | None = None,
 ) -> Client:
-    """Connects to a ``freepush-server`` at ``address`` (``host:port`` or
-    ``http://host:port``) and waits up to ``timeout`` seconds for the
-    connection to be ready.
+    """Connects to a ``freepush-server`` at ``address`` (``host:port``,
+    ``http://host:port`` or ``https://host:port``) and waits up to
+    ``timeout`` seconds for the connection to be ready.
 
     ``retries`` and ``backoff`` govern how a control session re-opens its
     stream after the connection broke (see :class:`ConnectOptions`).
 
+    TLS (an ``https://`` address, or any of ``ca``, ``cert``,
+    ``server_name`` given): ``ca`` is the CA that signed the server's
+    certificate (the system's roots when ``None``); ``cert`` and ``key``
+    are this client's certificate and key for a server that asks for one
+    (mutual TLS); each is a PEM file's path or its contents as bytes.
+    ``server_name`` is the name the server's certificate must carry when
+    it is not the address's host. ``token`` is sent as
+    ``authorization: Bearer <token>`` with every call.
+
     Raises:
         FreepushError: with code ``UNAVAILABLE`` when no connection could be
-            made in time.
+            made in time (a refused TLS handshake included), and
+            ``INVALID_ARGUMENT`` for unreadable files or a bad token.
     """
     options = ConnectOptions(
         timeout=timeout, retries=retries, backoff=backoff, max_message_bytes=max_message_bytes
     )
     target = normalize_address(address)
-    channel = grpc.insecure_channel(
-        target,
-        options=[
-            ("grpc.max_receive_message_length", max_message_bytes),
-            ("grpc.max_send_message_length", -1),
-            # Re-dial quickly after the server restarts (gRPC's default
-            # starts at 1 s and grows to 120 s).
-            ("grpc.initial_reconnect_backoff_ms", 100),
-            ("grpc.min_reconnect_backoff_ms", 100),
-            ("grpc.max_reconnect_backoff_ms", 1000),
-            ("grpc.keepalive_time_ms", 20_000),
-            ("grpc.keepalive_permit_without_calls", 0),
-            ("grpc.enable_retries", 0),
-        ],
-    )
+    if (cert is None) != (key is None):
+        raise FreepushError(
+            grpc.StatusCode.INVALID_ARGUMENT,
+            "a client certificate needs its key, and a key its certificate",
+        )
+    tls = wants_tls(address, ca is not None or cert is not None or server_name is not None)
+    bearer = _Bearer(token) if token is not None else None
+    channel_options: list[tuple[str, Any]] = [
+        ("grpc.max_receive_message_length", max_message_bytes),
+        ("grpc.max_send_message_length", -1),
+        # Re-dial quickly after the server restarts (gRPC's default
+        # starts at 1 s and grows to 120 s).
+        ("grpc.initial_reconnect_backoff_ms", 100),
+        ("grpc.min_reconnect_backoff_ms", 100),
+        ("grpc.max_reconnect_backoff_ms", 1000),
+        ("grpc.keepalive_time_ms", 20_000),
+        ("grpc.keepalive_permit_without_calls", 0),
+        ("grpc.enable_retries", 0),
+    ]
+    if server_name is not None:
+        channel_options.append(("grpc.ssl_target_name_override", server_name))
+    if tls:
+        credentials = grpc.ssl_channel_credentials(
+            root_certificates=_pem(ca, "CA certificate"),
+            private_key=_pem(key, "client key"),
+            certificate_chain=_pem(cert, "client certificate"),
+        )
+        channel = grpc.secure_channel(target, credentials, options=channel_options)
+    else:
+        channel = grpc.insecure_channel(target, options=channel_options)
     try:
         grpc.channel_ready_future(channel).result(timeout=timeout)
     except grpc.FutureTimeoutError:
@@ -130,7 +247,7 @@ def connect(
             grpc.StatusCode.UNAVAILABLE,
             f"cannot connect to {target}: not ready within {timeout:g} s",
         ) from None
-    return Client(channel, target, options)
+    return Client(channel, target, options, bearer)
 
 
 class Client:
@@ -142,12 +259,20 @@ class Client:
     Failures raise :class:`~freepush.errors.FreepushError`.
     """
 
-    def __init__(self, channel: grpc.Channel, address: str, options: ConnectOptions) -> None:
+    def __init__(
+        self,
+        channel: grpc.Channel,
+        address: str,
+        options: ConnectOptions,
+        bearer: _Bearer | None = None,
+    ) -> None:
         self._channel = channel
         self._address = address
         self._options = options
         self._closed = False
-        self._stub = pb_grpc.FreePushStub(channel)
+        # The token goes with every FreePush call; health needs none.
+        calls = channel if bearer is None else grpc.intercept_channel(channel, bearer)
+        self._stub = pb_grpc.FreePushStub(calls)
         self._health_check = channel.unary_unary(
             HEALTH_CHECK_METHOD,
             request_serializer=health_pb2.HealthCheckRequest.SerializeToString,
@@ -170,7 +295,8 @@ class Client:
 
     @property
     def channel(self) -> grpc.Channel:
-        """The gRPC channel, for other services on the same server."""
+        """The gRPC channel, for other services on the same server (without
+        the token: enough for health)."""
         return self._channel
 
     @property
