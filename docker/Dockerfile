@@ -55,6 +55,12 @@ RUN set -eux; \
 #   FREEPUSH_DRAIN_TIMEOUT_S how long streams may go on after SIGTERM (10)
 #   FREEPUSH_LOG             log level or filter (info, debug, ...)
 #   FREEPUSH_LOG_FORMAT      text | json
+#   FREEPUSH_TLS_CERT, FREEPUSH_TLS_KEY, FREEPUSH_TLS_CLIENT_CA
+#                            TLS (and client certificates) from mounted files
+#   FREEPUSH_AUTH_TOKEN_FILE bearer tokens, one per line (SIGHUP reloads)
+#   FREEPUSH_INSECURE        true: serve 0.0.0.0 without authentication
+# On 0.0.0.0 the server refuses to start without tokens, client
+# certificates or FREEPUSH_INSECURE=true (see docker/README.md, "Security").
 # (`freepush-server serve --help` lists the rest, each with its variable.)
 ENV FREEPUSH_LISTEN=0.0.0.0:50051 \
     FREEPUSH_METRICS_LISTEN=0.0.0.0:9090 \
@@ -67,10 +73,13 @@ EXPOSE 50051/tcp 9090/tcp
 USER 10001:10001
 WORKDIR /home/freepush
 
-# A grpc.health.v1 check made by our own client. Shell form on purpose: the
-# port follows FREEPUSH_LISTEN (everything after its last ':').
+# A grpc.health.v1 check made by our own client (health needs no token).
+# Shell form on purpose: the port follows FREEPUSH_LISTEN (everything after
+# its last ':'), and the scheme is https when the server has a certificate;
+# the client then trusts FREEPUSH_CLIENT_TLS_CA (and shows
+# FREEPUSH_CLIENT_TLS_CERT/KEY to a server that asks for client certificates).
 HEALTHCHECK --interval=15s --timeout=5s --start-period=20s --retries=3 \
-    CMD freepush health --server "http://127.0.0.1:${FREEPUSH_LISTEN##*:}" || exit 1
+    CMD freepush health --server "$([ -n "$FREEPUSH_TLS_CERT" ] && echo https || echo http)://127.0.0.1:${FREEPUSH_LISTEN##*:}" || exit 1
 
 # The server handles SIGTERM/SIGINT itself (graceful shutdown), so it runs
 # directly as PID 1 with no shell in between.

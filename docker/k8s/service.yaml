@@ -15,14 +15,13 @@ spec:
       port: 50051
       targetPort: grpc
       protocol: TCP
-      # Tells L7 balancers, meshes and Gateway API implementations that this
-      # is cleartext HTTP/2 (gRPC).
-      appProtocol: kubernetes.io/h2c
+      # gRPC over TLS, ended by the server itself (not kubernetes.io/h2c:
+      # it is not cleartext), so L7 balancers must pass it through as TCP.
     - name: metrics
       port: 9090
       targetPort: metrics
       protocol: TCP
-      appProtocol: http
+      appProtocol: https
 ---
 # Headless Service: DNS returns every ready pod's address, for gRPC clients
 # that balance themselves (e.g. target dns:///freepush-headless:50051 with
@@ -42,4 +41,3 @@ spec:
       port: 50051
       targetPort: grpc
       protocol: TCP
-      appProtocol: kubernetes.io/h2c

@@ -234,8 +234,9 @@ def test_connect_to_nothing_fails_with_unavailable() -> None:
         freepush.connect(f"127.0.0.1:{free_port()}", timeout=0.5)
     assert e.value.code is grpc.StatusCode.UNAVAILABLE
     assert time.monotonic() - started < 5.0
+    # TLS options with a plain-text address: refused before dialling.
     with pytest.raises(freepush.FreepushError) as e:
-        freepush.connect("https://127.0.0.1:1")
+        freepush.connect("http://127.0.0.1:1", ca=b"not used")
     assert e.value.code is grpc.StatusCode.INVALID_ARGUMENT
 
 
