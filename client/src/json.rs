@@ -102,6 +102,7 @@ pub fn stats_reply(s: &pb::StatsReply) -> Value {
         "sessions": s.sessions.iter().map(|x| json!({
             "id": x.id,
             "name": x.name,
+            "caller": x.caller,
             "solves": x.solves,
             "failures": x.failures,
             "deadline_misses": x.deadline_misses,

@@ -175,6 +175,9 @@ async fn tls_with_a_token_is_served_and_everyone_else_refused() {
     assert_eq!(stats.total_sessions, 1, "{stats:?}");
     assert_eq!(stats.solves, 3, "one Plan and two steps: {stats:?}");
     assert_eq!(stats.active_sessions, 1, "{stats:?}");
+    // The session is shown with the name of the token it opened with.
+    assert_eq!(stats.sessions[0].name, "trusted");
+    assert_eq!(stats.sessions[0].caller, "robot-7");
     session
         .finish()
         .await

@@ -75,8 +75,9 @@ def test_tls_with_a_token_runs_a_session(secure_server: ServerProcess, pki: Path
             for seq in range(2):
                 reply = session.step(start_observation(seq))
                 assert math.isfinite(reply.v) and math.isfinite(reply.omega)
-        stats = client.stats()
-        assert stats.total_sessions >= 1
+            # Shown with the name of its token (make-certs.sh names it robot).
+            stats = client.stats()
+            assert [(s.name, s.caller) for s in stats.sessions] == [("tls", "robot")]
 
 
 def test_without_the_token_every_call_but_health_is_unauthenticated(

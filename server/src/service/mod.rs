@@ -189,8 +189,16 @@ impl FreePush for FreePushService {
                 ctx.max_sessions
             )));
         }
+        // Put there by the token check, when the server has tokens.
+        let caller = request.extensions().get::<auth::Caller>().cloned();
         let (tx, rx) = mpsc::channel(2);
-        tokio::spawn(session::run(ctx.clone(), request.into_inner(), tx, permit));
+        tokio::spawn(session::run(
+            ctx.clone(),
+            request.into_inner(),
+            tx,
+            permit,
+            caller,
+        ));
         Ok(Response::new(Box::pin(ReceiverStream::new(rx))))
     }
 

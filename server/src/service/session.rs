@@ -31,6 +31,8 @@ use freepush_proto::v1 as pb;
 use tokio::sync::{mpsc, watch, Notify};
 use tonic::{Status, Streaming};
 
+use super::auth::Caller;
+
 use freepush_model::ParamError;
 
 use super::convert::{self, SessionSetup};
@@ -139,6 +141,7 @@ pub async fn run(
     mut inbound: Streaming<pb::ControlRequest>,
     out: ReplyTx,
     permit: SessionPermit,
+    caller: Option<Caller>,
 ) {
     let mut abort = ctx.abort_sessions.subscribe();
     let first = tokio::select! {
@@ -211,12 +214,15 @@ pub async fn run(
             return;
         }
     };
-    ctx.stats.session_opened(id, &setup.name, pin.worker());
+    let caller = caller.map_or_else(String::new, |c| c.0.to_string());
+    ctx.stats
+        .session_opened(id, &setup.name, &caller, pin.worker());
     // The stats entry goes with the task, however it ends (a panic too).
     let _books = StatsEntry(&ctx, id);
     tracing::info!(
         session = id,
         name = %setup.name,
+        caller = %caller,
         worker = pin.worker(),
         worker_pid = pin.pid,
         horizon = setup.config.mpc.horizon,

@@ -102,6 +102,7 @@ impl Counters {
 
 struct SessionEntry {
     name: String,
+    caller: String,
     worker: u32,
     counters: Counters,
 }
@@ -157,13 +158,16 @@ impl Stats {
         }
     }
 
-    pub fn session_opened(&self, id: u64, name: &str, worker: usize) {
+    /// Session `id` named `name`, opened by `caller` (a token's name, or
+    /// empty), pinned to `worker`.
+    pub fn session_opened(&self, id: u64, name: &str, caller: &str, worker: usize) {
         let mut s = lock(&self.inner);
         s.total_sessions += 1;
         s.sessions.insert(
             id,
             SessionEntry {
                 name: name.to_string(),
+                caller: caller.to_string(),
                 worker: worker as u32,
                 counters: Counters::new(),
             },
@@ -264,6 +268,7 @@ impl Stats {
                     worker: e.worker,
                     demand: demand(*id).0,
                     demand_measured: demand(*id).1,
+                    caller: e.caller.clone(),
                 })
                 .collect(),
             workers: workers
@@ -461,8 +466,8 @@ mod tests {
     #[test]
     fn server_and_session_books() {
         let stats = Stats::new();
-        stats.session_opened(1, "a", 0);
-        stats.session_opened(2, "b", 1);
+        stats.session_opened(1, "a", "robot-7", 0);
+        stats.session_opened(2, "b", "", 1);
         for ms in 1..=100u64 {
             stats.step(
                 Some(1),
@@ -504,6 +509,8 @@ mod tests {
         assert_eq!(r.sessions[0].solves, 100);
         assert_eq!(r.sessions[1].dropped_observations, 1);
         assert_eq!(r.sessions[1].worker, 1);
+        assert_eq!(r.sessions[0].caller, "robot-7");
+        assert_eq!(r.sessions[1].caller, "");
         assert_eq!(
             (r.sessions[0].demand, r.sessions[0].demand_measured),
             (0.125, true)
