@@ -7,6 +7,10 @@
 //! - `load`: M real-time robots against a local server, latency summary;
 //! - `config`: the effective configuration of a partial one, offline.
 //!
+//! Every command that talks to a server takes the connection flags:
+//! `--tls-ca`, `--tls-cert`/`--tls-key` (mutual TLS), `--tls-domain`,
+//! `--token`/`--token-file`, each also a `FREEPUSH_CLIENT_*` variable.
+//!
 //! Exit codes: 0 success, 1 failure (goal not reached, not serving, RPC
 //! error), 2 bad flags or input, 130 interrupted.
 

@@ -6,7 +6,7 @@
 //! serving; SIGHUP reloads the tokens without dropping a session; a
 //! network address without authentication is refused; the metrics
 //! endpoint beyond loopback is TLS; the `freepush` command line takes the
-//! TLS and token options.
+//! TLS and token options; a session's reconnect keeps them.
 
 use std::process::{Command, Stdio};
 use std::sync::Arc;
@@ -448,4 +448,38 @@ async fn the_command_line_takes_tls_and_a_token() {
     assert_eq!(out.status.code(), Some(1), "{out:?}");
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("UNAUTHENTICATED"), "{err}");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_session_reconnects_with_its_tls_and_token() {
+    let pki = Pki::new();
+    let flags = pki.serve_flags();
+    let first = Server::start(&strings(&flags));
+    let port = first.port();
+    let https = first.https_address();
+    let client = connect_with(&https, Some(pki.client_tls()), Some(ROBOT_TOKEN))
+        .await
+        .unwrap();
+    let mut session = one_step(&client, "survivor").await;
+
+    // The server dies hard; another with the same files comes up on the port.
+    first.signal(libc::SIGKILL);
+    drop(first);
+    let second = Server::start_on(&format!("127.0.0.1:{port}"), &strings(&flags));
+    let model = freepush_config::Config::default().model();
+    let reply = session
+        .step(observation(&model, &START, 0.1, 1))
+        .await
+        .expect("the session carries on on the new server, over TLS with its token");
+    assert!(reply.v.is_finite());
+    assert_eq!(session.reconnects(), 1);
+    let stats = client.stats().await.expect("the client's calls too");
+    assert_eq!(stats.sessions.len(), 1, "{stats:?}");
+    assert_eq!(stats.sessions[0].caller, "robot-7");
+    assert!(
+        !second.stderr_tail().contains("refused"),
+        "{}",
+        second.stderr_tail()
+    );
+    session.finish().await.unwrap();
 }
