@@ -13,7 +13,7 @@ from pathlib import Path
 
 import grpc
 import pytest
-from conftest import REPO_ROOT, ServerProcess
+from conftest import REPO_ROOT, ServerProcess, free_port
 
 import freepush
 from freepush import FreepushError
@@ -33,16 +33,20 @@ def pki(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return out
 
 
-@pytest.fixture(scope="module")
-def secure_server(
-    server_bin: Path, pki: Path, tmp_path_factory: pytest.TempPathFactory
-) -> Iterator[ServerProcess]:
-    flags = (
+def secure_flags(pki: Path) -> tuple[str, ...]:
+    return (
         "--tls-cert", str(pki / "server.pem"),
         "--tls-key", str(pki / "server.key"),
         "--tls-client-ca", str(pki / "ca.pem"),
         "--auth-token-file", str(pki / "tokens"),
     )  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def secure_server(
+    server_bin: Path, pki: Path, tmp_path_factory: pytest.TempPathFactory
+) -> Iterator[ServerProcess]:
+    flags = secure_flags(pki)
     proc = ServerProcess(server_bin, tmp_path_factory.mktemp("secure"), extra_args=flags)
     proc.start()
     yield proc
@@ -78,6 +82,34 @@ def test_tls_with_a_token_runs_a_session(secure_server: ServerProcess, pki: Path
             # Shown with the name of its token (make-certs.sh names it robot).
             stats = client.stats()
             assert [(s.name, s.caller) for s in stats.sessions] == [("tls", "robot")]
+
+
+def test_a_session_reconnects_with_its_tls_and_token(
+    server_bin: Path, pki: Path, tmp_path: Path
+) -> None:
+    proc = ServerProcess(
+        server_bin, tmp_path, listen=f"127.0.0.1:{free_port()}", extra_args=secure_flags(pki)
+    )
+    try:
+        port = proc.start().rsplit(":", 1)[1]
+        with freepush.connect(
+            f"localhost:{port}",  # TLS because of the options
+            timeout=10.0,
+            retries=5,
+            ca=pki / "ca.pem",
+            cert=pki / "client.pem",
+            key=pki / "client.key",
+            token=token(pki),
+        ) as client:
+            with client.session(CONFIG, goal=GOAL, reply_timeout=60.0) as session:
+                session.step(start_observation(0))
+                proc.kill()
+                proc.start()
+                reply = session.step(start_observation(1))
+                assert reply.seq == 1 and session.reconnects == 1
+                assert [s.caller for s in client.stats().sessions] == ["robot"]
+    finally:
+        proc.kill()
 
 
 def test_without_the_token_every_call_but_health_is_unauthenticated(
