@@ -230,6 +230,10 @@ async fn stopped(mut stop: watch::Receiver<bool>) {
 async fn run(args: ServeArgs) -> Result<(), CliError> {
     let metrics_listen = args.metrics_listen.as_deref().filter(|a| !a.is_empty());
     let security = args.security.load(metrics_listen)?;
+    // From here on (well before the listening line) a SIGHUP reloads.
+    if let Some(tokens) = &security.tokens {
+        reload_on_sighup(tokens.clone())?;
+    }
     let listener = TcpListener::bind(&args.listen)
         .await
         .map_err(|e| runtime_error(&format!("binding {}", args.listen), &e))?;
@@ -270,10 +274,6 @@ async fn run(args: ServeArgs) -> Result<(), CliError> {
         args.max_sessions as usize,
     ));
 
-    // Installed before the listening line: from then on a SIGHUP reloads.
-    if let Some(tokens) = &security.tokens {
-        reload_on_sighup(tokens.clone())?;
-    }
     let (stop_tx, stop_rx) = watch::channel(false);
     let (health, mut server) = start_grpc(
         listener,

@@ -31,10 +31,9 @@ use freepush_proto::v1 as pb;
 use tokio::sync::{mpsc, watch, Notify};
 use tonic::{Status, Streaming};
 
-use super::auth::Caller;
-
 use freepush_model::ParamError;
 
+use super::auth::Caller;
 use super::convert::{self, SessionSetup};
 use super::pool::{lock, Pin};
 use super::protocol::{self as wire, request, response};
