@@ -33,6 +33,7 @@ use tonic::{Status, Streaming};
 
 use freepush_model::ParamError;
 
+use super::auth::Caller;
 use super::convert::{self, SessionSetup};
 use super::pool::{lock, Pin};
 use super::protocol::{self as wire, request, response};
@@ -139,6 +140,7 @@ pub async fn run(
     mut inbound: Streaming<pb::ControlRequest>,
     out: ReplyTx,
     permit: SessionPermit,
+    caller: Option<Caller>,
 ) {
     let mut abort = ctx.abort_sessions.subscribe();
     let first = tokio::select! {
@@ -211,12 +213,15 @@ pub async fn run(
             return;
         }
     };
-    ctx.stats.session_opened(id, &setup.name, pin.worker());
+    let caller = caller.map_or_else(String::new, |c| c.0.to_string());
+    ctx.stats
+        .session_opened(id, &setup.name, &caller, pin.worker());
     // The stats entry goes with the task, however it ends (a panic too).
     let _books = StatsEntry(&ctx, id);
     tracing::info!(
         session = id,
         name = %setup.name,
+        caller = %caller,
         worker = pin.worker(),
         worker_pid = pin.pid,
         horizon = setup.config.mpc.horizon,
