@@ -119,7 +119,7 @@ mod options;
 mod solver;
 
 pub use options::{HessianMode, MuStrategy, OptionValue, Options};
-pub use solver::Solver;
+pub use solver::{watch_cancel_flag, Solver};
 
 use std::time::Duration;
 

@@ -14,6 +14,28 @@ use crate::{Error, IterationBudget, Options, Problem, Solution, SolveReport, Sta
 /// Serialises every use of Ipopt in the process (see the crate docs for why).
 static IPOPT_LOCK: Mutex<()> = Mutex::new(());
 
+thread_local! {
+    /// The cancel flag of the solves this thread runs ([`watch_cancel_flag`]).
+    static CANCEL: std::cell::RefCell<Option<std::sync::Arc<std::sync::atomic::AtomicBool>>> =
+        const { std::cell::RefCell::new(None) };
+}
+
+/// Solves run by the calling thread from now on stop at their next iteration once `flag` is
+/// set (from any thread), as if their deadline had come: [`Status::DeadlineReached`] with the
+/// last iterate. A solve started while it is set stops at its first iteration. `None` stops
+/// watching. This is how a caller that has gone (a cancelled request) frees the solver.
+pub fn watch_cancel_flag(flag: Option<std::sync::Arc<std::sync::atomic::AtomicBool>>) {
+    CANCEL.with(|c| *c.borrow_mut() = flag);
+}
+
+fn cancel_requested() -> bool {
+    CANCEL.with(|c| {
+        c.borrow()
+            .as_ref()
+            .is_some_and(|f| f.load(std::sync::atomic::Ordering::Relaxed))
+    })
+}
+
 fn ipopt_lock() -> MutexGuard<'static, ()> {
     // A poisoned lock only means a thread panicked while holding it; the guarded data is `()`.
     IPOPT_LOCK.lock().unwrap_or_else(|e| e.into_inner())
@@ -876,6 +898,10 @@ unsafe extern "C" fn intermediate_cb<P: Problem>(
         if let Some(last) = cb.last_iteration.replace(now) {
             cb.longest_iteration = cb.longest_iteration.max(now - last);
         }
+        if cancel_requested() {
+            cb.deadline_hit = true;
+            return false;
+        }
         match cb.deadline {
             Some(deadline) if now + cb.longest_iteration >= deadline => {
                 cb.deadline_hit = true;
@@ -970,6 +996,35 @@ mod tests {
             }
             assert!(solver.solution().lambda.is_empty());
         }
+    }
+
+    #[test]
+    fn a_cancel_flag_set_from_another_thread_stops_the_solve_at_its_next_iteration() {
+        use std::sync::atomic::{AtomicBool, Ordering};
+        use std::sync::Arc;
+        let iteration = Duration::from_millis(50);
+        let mut solver = Solver::new(Separable(3, iteration), &Options::default()).unwrap();
+        let flag = Arc::new(AtomicBool::new(false));
+        watch_cancel_flag(Some(flag.clone()));
+        let setter = {
+            let flag = flag.clone();
+            std::thread::spawn(move || {
+                std::thread::sleep(Duration::from_millis(60));
+                flag.store(true, Ordering::Relaxed);
+            })
+        };
+        let started = Instant::now();
+        let cut = solver.solve(Start::Cold, None).unwrap();
+        let took = started.elapsed();
+        setter.join().unwrap();
+        assert_eq!(cut.status, Status::DeadlineReached, "{cut:?}");
+        // Stopped at the iteration after the flag, not at convergence.
+        assert!(took < iteration * 3, "{took:?}");
+        // Once cleared (or unwatched), solves run to the end again.
+        flag.store(false, Ordering::Relaxed);
+        let free = solver.solve(Start::Cold, None).unwrap();
+        assert_eq!(free.status, Status::Converged, "{free:?}");
+        watch_cancel_flag(None);
     }
 
     #[test]

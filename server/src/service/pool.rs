@@ -413,6 +413,22 @@ impl Queue {
     }
 }
 
+/// Cancels request `id` (if set) on its worker when dropped: a call whose
+/// caller went away before the answer.
+struct CancelUnanswered<'a> {
+    pool: &'a Pool,
+    slot: &'a Slot,
+    id: Option<u64>,
+}
+
+impl Drop for CancelUnanswered<'_> {
+    fn drop(&mut self) {
+        if let Some(id) = self.id {
+            self.pool.cancel_running(self.slot, |r| r.id == id);
+        }
+    }
+}
+
 /// Cuts the budget of `body` (a Plan or a step) to `slice_ms` from now.
 fn cut_to_slice(body: &mut request::Body, slice_ms: f64) {
     match body {
@@ -517,6 +533,9 @@ impl Pin {
 impl Drop for Pin {
     fn drop(&mut self) {
         lock(&self.slot.queue).close(self.session);
+        // A step of this session still solving has nobody to answer.
+        let session = Lane::Session(self.session);
+        self.pool.cancel_running(&self.slot, |r| r.lane == session);
         // Best effort: a dead or restarted worker has forgotten it anyway.
         self.pool.send_only(
             &self.slot,
@@ -784,12 +803,43 @@ impl Pool {
         }
         lock(&slot.queue).push(id, lane, generation, body, tx, Instant::now());
         self.pump(slot);
-        match rx.await {
+        // One-shot work whose caller goes stops solving at once; a session's
+        // step runs on (its late result is the next step's warm start) until
+        // the session itself goes ([`Pin`]'s drop).
+        let mut cancel = CancelUnanswered {
+            pool: self,
+            slot,
+            id: (lane == Lane::OneShot).then_some(id),
+        };
+        let reply = match rx.await {
             Ok(reply) => reply,
             Err(_) => Err(WorkerError::Gone(format!(
                 "solver worker {} died before answering",
                 slot.index
             ))),
+        };
+        cancel.id = None;
+        reply
+    }
+
+    /// Asks `slot`'s worker to stop the request it runs at its solver's
+    /// next iteration, if that request is `which` (the request then answers
+    /// as a deadline cut, and the worker takes the next one).
+    fn cancel_running(&self, slot: &Slot, which: impl Fn(&Running) -> bool) {
+        let q = lock(&slot.queue);
+        let Some(id) = q.running.as_ref().filter(|r| which(r)).map(|r| r.id) else {
+            return;
+        };
+        if let Some(l) = lock(&slot.live).as_ref() {
+            tracing::debug!(
+                worker = slot.index,
+                request = id,
+                "cancelling a running request"
+            );
+            let _ = l.tx.send(wire::frame(&wire::Request {
+                id: 0,
+                body: Some(request::Body::Cancel(wire::Cancel { id })),
+            }));
         }
     }
 

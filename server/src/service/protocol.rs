@@ -19,7 +19,7 @@ pub const MAX_FRAME: usize = 64 << 20;
 pub struct Request {
     #[prost(uint64, tag = "1")]
     pub id: u64,
-    #[prost(oneof = "request::Body", tags = "2, 3, 4, 5, 6")]
+    #[prost(oneof = "request::Body", tags = "2, 3, 4, 5, 6, 7")]
     pub body: Option<request::Body>,
 }
 
@@ -41,7 +41,19 @@ pub mod request {
         /// Answered at once by `Pong` (start-up check, overhead measurement).
         #[prost(message, tag = "6")]
         Ping(super::Ping),
+        /// Stop request `id` at its solver's next iteration if it is the
+        /// one running (its caller has gone); no response of its own: the
+        /// request answers as a deadline cut. Read while a request runs.
+        #[prost(message, tag = "7")]
+        Cancel(super::Cancel),
     }
+}
+
+#[derive(Clone, PartialEq, prost::Message)]
+pub struct Cancel {
+    /// The id of the request to stop.
+    #[prost(uint64, tag = "1")]
+    pub id: u64,
 }
 
 #[derive(Clone, PartialEq, prost::Message)]
@@ -212,6 +224,13 @@ pub struct StepResult {
     /// The pose goal got a new route after a stall.
     #[prost(bool, tag = "17")]
     pub rerouted: bool,
+    /// The commands the session's fallback gives for its next steps if
+    /// they are not answered in time, oldest first, as `[v, ω]` pairs: the
+    /// rest of the plan the worker would fall back on (empty: a stop).
+    /// The front answers from these when a step's budget ends before the
+    /// worker has ([`super::session`]).
+    #[prost(double, repeated, tag = "18")]
+    pub ahead: Vec<f64>,
 }
 
 #[derive(Clone, Copy, PartialEq, Eq, Debug, prost::Enumeration)]

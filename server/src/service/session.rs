@@ -19,6 +19,13 @@
 //! solved for a client that has gone: the loop checks the reply stream
 //! before each step and withdraws a step still waiting for its worker when
 //! the client leaves ([`super::pool`] drops it unsent).
+//!
+//! Every step's reply leaves by the observation's receipt plus its budget
+//! (`mpc.deadline_ms`): if the worker has not answered by then (queued
+//! behind other work, descheduled, stopped), the front answers with the
+//! fallback, the previous plan's next command or a stop, marked as a
+//! missed deadline; the worker's late result only warm-starts the next
+//! step.
 
 use std::collections::VecDeque;
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -58,6 +65,11 @@ impl Drop for SessionPermit {
 pub const READ_RATE: f64 = 1000.0;
 /// Messages read at once beyond [`READ_RATE`] (a burst after a pause).
 pub const READ_BURST: f64 = 100.0;
+
+/// How long before a step's budget ends the front's reply timer is set:
+/// tokio's timer fires up to a millisecond after its instant (it counts
+/// whole milliseconds), and the fallback must still leave by the budget.
+pub const TIMER_LEAD: Duration = Duration::from_millis(1);
 
 /// A token bucket: how long to wait before reading the next message.
 struct ReadRate {
@@ -421,6 +433,9 @@ async fn process_loop(
     let mut in_flight: VecDeque<[f64; 2]> = VecDeque::with_capacity(keep + 1);
     // The observation the worker answered last.
     let mut worker_seq: Option<u64> = None;
+    // The commands the fallback gives next, if the worker does not answer
+    // in time (what it said with its last answer, less what was used since).
+    let mut ahead: VecDeque<[f64; 2]> = VecDeque::new();
     loop {
         let next = loop {
             {
@@ -460,7 +475,7 @@ async fn process_loop(
         }
         let send_path = target.path.is_some() && worker_version != Some(target.version);
         let (mut reply, called_worker) = tokio::select! {
-            r = answer(ctx, setup, pin, &p, &target, &mut tracker, send_path, (&in_flight, worker_seq), id) => r?,
+            r = answer(ctx, setup, pin, &p, &target, &mut tracker, send_path, (&in_flight, worker_seq, &mut ahead), id) => r?,
             _ = out.closed() => return Ok(replies),
         };
         if send_path && called_worker {
@@ -518,7 +533,7 @@ async fn answer(
     target: &Target,
     tracker: &mut PathTracker,
     send_path: bool,
-    (in_flight, worker_seq): (&VecDeque<[f64; 2]>, Option<u64>),
+    (in_flight, worker_seq, ahead): (&VecDeque<[f64; 2]>, Option<u64>, &mut VecDeque<[f64; 2]>),
     id: u64,
 ) -> Result<(pb::ControlReply, bool), Status> {
     let object = p.observation.object;
@@ -568,24 +583,36 @@ async fn answer(
     let waited = p.received.elapsed();
     let deadline_monotonic_ns =
         wire::monotonic_ns() + budget.saturating_sub(waited).as_nanos() as u64;
-    let result = pin
-        .call(request::Body::Step(wire::Step {
-            session: id,
-            state: p.estimate.state.to_vec(),
-            goal: goal.to_vec(),
-            include_plan: setup.settings.include_plan,
-            deadline_monotonic_ns,
-            in_flight: in_flight.iter().flatten().copied().collect(),
-            contiguous: worker_seq.is_some_and(|s| s.checked_add(1) == Some(p.seq)),
-            follow_path: target.path.is_some(),
-            path: target
-                .path
-                .as_ref()
-                .filter(|_| send_path)
-                .map(|p| convert::path_to_proto(p)),
-        }))
-        .await
-        .map_err(Status::from)?;
+    let call = pin.call(request::Body::Step(wire::Step {
+        session: id,
+        state: p.estimate.state.to_vec(),
+        goal: goal.to_vec(),
+        include_plan: setup.settings.include_plan,
+        deadline_monotonic_ns,
+        in_flight: in_flight.iter().flatten().copied().collect(),
+        contiguous: worker_seq.is_some_and(|s| s.checked_add(1) == Some(p.seq)),
+        follow_path: target.path.is_some(),
+        path: target
+            .path
+            .as_ref()
+            .filter(|_| send_path)
+            .map(|p| convert::path_to_proto(p)),
+    }));
+    // The reply leaves by the budget whatever the worker does: past it
+    // the fallback answers, and the worker's late result (its request goes
+    // on) is only the next step's warm start.
+    let reply_by = tokio::time::Instant::from_std(p.received + budget.saturating_sub(TIMER_LEAD));
+    let Ok(result) = tokio::time::timeout_at(reply_by, call).await else {
+        fall_back(&mut reply, ahead);
+        tracing::debug!(
+            session = id,
+            seq = p.seq,
+            source = reply.source,
+            "the worker was late: answered with the fallback"
+        );
+        return Ok((reply, false));
+    };
+    let result = result.map_err(Status::from)?;
     let round_trip = sent.elapsed();
     let response::Body::Stepped(r) = result else {
         return Err(Status::internal(format!(
@@ -608,7 +635,24 @@ async fn answer(
     reply.delay_periods = r.delay_periods;
     reply.adjusted_fields = r.adjustments.into_iter().map(|a| a.field).collect();
     reply.plan = r.plan;
+    *ahead = r.ahead.chunks_exact(2).map(|c| [c[0], c[1]]).collect();
     Ok((reply, true))
+}
+
+/// Makes `reply` the fallback of a step the worker did not answer within
+/// its budget: the next command of the last plan (`ahead`, which it
+/// uses up), or a stop; marked as a missed deadline like the worker's own
+/// fallbacks (`DEADLINE_REACHED`, source `PREVIOUS_PLAN` or `STOP`).
+fn fall_back(reply: &mut pb::ControlReply, ahead: &mut VecDeque<[f64; 2]>) {
+    let (command, source) = match ahead.pop_front() {
+        Some(c) => (c, pb::CommandSource::PreviousPlan),
+        None => ([0.0, 0.0], pb::CommandSource::Stop),
+    };
+    reply.v = command[0];
+    reply.omega = command[1];
+    reply.source = source as i32;
+    reply.status = pb::SolveStatus::DeadlineReached as i32;
+    reply.deadline_missed = true;
 }
 
 #[cfg(test)]
@@ -638,6 +682,31 @@ mod tests {
                 assert_eq!(e.field, "observation.client_time");
             }
         }
+    }
+
+    #[test]
+    fn the_front_falls_back_on_the_plan_ahead_then_stops() {
+        let mut ahead: VecDeque<[f64; 2]> = [[0.1, 0.2], [0.3, -0.1]].into();
+        let mut replies = Vec::new();
+        for _ in 0..3 {
+            let mut r = pb::ControlReply::default();
+            fall_back(&mut r, &mut ahead);
+            assert!(r.deadline_missed);
+            assert_eq!(r.status, pb::SolveStatus::DeadlineReached as i32);
+            replies.push((r.v, r.omega, r.source));
+        }
+        let (previous, stop) = (
+            pb::CommandSource::PreviousPlan as i32,
+            pb::CommandSource::Stop as i32,
+        );
+        assert_eq!(
+            replies,
+            vec![
+                (0.1, 0.2, previous),
+                (0.3, -0.1, previous),
+                (0.0, 0.0, stop)
+            ]
+        );
     }
 
     #[test]

@@ -7,8 +7,10 @@
 //! so the front runs several of these to use several cores.
 
 use std::collections::HashMap;
+use std::collections::VecDeque;
 use std::io::{BufReader, BufWriter, Write};
 use std::panic::{catch_unwind, AssertUnwindSafe};
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::Instant;
 
@@ -16,7 +18,7 @@ use prost::Message;
 
 use super::protocol::{self as wire, request, response, FailureKind};
 use crate::cli::CliError;
-use crate::controller::{Command, Controller, StepOutput};
+use crate::controller::{Command, CommandSource, Controller, StepOutput};
 use crate::template::Templates;
 use crate::Config;
 
@@ -28,8 +30,12 @@ pub const WORKER_INDEX_ENV: &str = "FREEPUSH_WORKER_INDEX";
 /// start-up (`1`, the server's default) or not (`0`; also when unset).
 pub const WORKER_SEED_ENV: &str = "FREEPUSH_WORKER_SEED_TEMPLATES";
 
+#[derive(Default)]
 struct Worker {
     sessions: HashMap<u64, Controller>,
+    /// Per session, the commands its fallback gives next (the rest of the
+    /// plan it would replay; [`wire::StepResult::ahead`]).
+    ahead: HashMap<u64, VecDeque<[f64; 2]>>,
     /// Cold-start templates per configuration, shared by its sessions
     /// (the most recently opened configuration last).
     templates: Vec<(Config, Arc<Mutex<Templates>>)>,
@@ -107,6 +113,7 @@ fn step_result(out: &StepOutput, include_plan: bool) -> wire::StepResult {
         rerouted: out.rerouted,
         friction_mu_estimate: out.friction_mu.unwrap_or(0.0),
         delay_periods: out.delay_periods as u32,
+        ahead: Vec::new(),
     }
 }
 
@@ -137,12 +144,43 @@ impl Worker {
             request::Body::Ping(p) => Some(response::Body::Pong(p)),
             request::Body::Close(c) => {
                 self.sessions.remove(&c.session);
+                self.ahead.remove(&c.session);
                 None
             }
             request::Body::Open(o) => Some(self.open(o).unwrap_or_else(response::Body::Error)),
             request::Body::Step(s) => Some(self.step(s).unwrap_or_else(response::Body::Error)),
             request::Body::Plan(p) => Some(plan(p).unwrap_or_else(response::Body::Error)),
+            // Handled by the reader (`CancelGate`); one that gets here has
+            // nothing left to stop.
+            request::Body::Cancel(_) => None,
         }
+    }
+
+    /// The answer to a step of `session` that gave `out`, with the commands
+    /// its fallback gives next: the rest of a new plan (the controller
+    /// replays `states[k + 1]` at its k-th step without one), one fewer
+    /// after a replayed step, none after a stop.
+    fn stepped(&mut self, session: u64, out: &StepOutput, include_plan: bool) -> response::Body {
+        use freepush_model::state::ix;
+        let ahead = self.ahead.entry(session).or_default();
+        match out.source {
+            CommandSource::Plan => {
+                *ahead = out
+                    .plan
+                    .states
+                    .iter()
+                    .skip(2)
+                    .map(|x| [x[ix::V], x[ix::OMEGA]])
+                    .collect();
+            }
+            CommandSource::PreviousPlan => {
+                ahead.pop_front();
+            }
+            CommandSource::Stop => ahead.clear(),
+        }
+        let mut r = step_result(out, include_plan);
+        r.ahead = ahead.iter().flatten().copied().collect();
+        response::Body::Stepped(r)
     }
 
     fn open(&mut self, o: wire::Open) -> Result<response::Body, wire::Failure> {
@@ -235,7 +273,7 @@ impl Worker {
         }
         if late {
             let out = controller.skip(&state);
-            return Ok(response::Body::Stepped(step_result(&out, s.include_plan)));
+            return Ok(self.stepped(s.session, &out, s.include_plan));
         }
         let follow = s.follow_path;
         let stepped = catch_unwind(AssertUnwindSafe(|| {
@@ -246,7 +284,7 @@ impl Worker {
             }
         }));
         match stepped {
-            Ok(Ok(out)) => Ok(response::Body::Stepped(step_result(&out, s.include_plan))),
+            Ok(Ok(out)) => Ok(self.stepped(s.session, &out, s.include_plan)),
             Ok(Err(e)) => Err(failure(FailureKind::Internal, format!("controller: {e}"))),
             Err(panic) => {
                 // Whatever state the panic left the controller in, it is not
@@ -320,6 +358,84 @@ fn die_with_parent() {
     }
 }
 
+/// Which request runs now, and the cancels read for one not started yet;
+/// `flag` is what the solver's intermediate callback reads
+/// ([`freepush_ipopt::watch_cancel_flag`]).
+#[derive(Default)]
+struct CancelGate {
+    state: Mutex<GateState>,
+    flag: Arc<AtomicBool>,
+}
+
+#[derive(Default)]
+struct GateState {
+    running: Option<u64>,
+    /// Cancels read before their request started (the front sends one only
+    /// after its request, but the request may still be in the channel).
+    early: Vec<u64>,
+}
+
+impl CancelGate {
+    fn lock(&self) -> std::sync::MutexGuard<'_, GateState> {
+        self.state.lock().unwrap_or_else(|p| p.into_inner())
+    }
+
+    /// The front cancelled request `id`.
+    fn cancel(&self, id: u64) {
+        let mut s = self.lock();
+        if s.running == Some(id) {
+            self.flag.store(true, Ordering::Relaxed);
+        } else if s.early.len() < 64 {
+            s.early.push(id);
+        }
+    }
+
+    /// Request `id` starts. The front writes one request at a time, so a
+    /// cancel read early for another one is for a request already answered.
+    fn start(&self, id: u64) {
+        let mut s = self.lock();
+        let cancelled = s.early.contains(&id);
+        s.early.clear();
+        s.running = Some(id);
+        self.flag.store(cancelled, Ordering::Relaxed);
+    }
+
+    fn finish(&self) {
+        let mut s = self.lock();
+        s.running = None;
+        self.flag.store(false, Ordering::Relaxed);
+    }
+}
+
+/// Reads and decodes the front's requests until stdin closes, handling
+/// `Cancel`s at once and passing the rest on.
+fn read_requests(
+    input: &mut impl std::io::BufRead,
+    gate: &CancelGate,
+    requests: &std::sync::mpsc::SyncSender<Result<wire::Request, String>>,
+) {
+    loop {
+        let next = match wire::read_frame_sync(input) {
+            Ok(Some(body)) => wire::Request::decode(body.as_slice())
+                .map_err(|e| format!("worker: undecodable request: {e}")),
+            Ok(None) => return,
+            Err(e) => Err(format!("worker stdin: {e}")),
+        };
+        if let Ok(wire::Request {
+            body: Some(request::Body::Cancel(c)),
+            ..
+        }) = &next
+        {
+            gate.cancel(c.id);
+            continue;
+        }
+        let failed = next.is_err();
+        if requests.send(next).is_err() || failed {
+            return;
+        }
+    }
+}
+
 /// `freepush-server worker`.
 pub fn worker_main() -> Result<(), CliError> {
     super::init_logging_from_env();
@@ -327,33 +443,38 @@ pub fn worker_main() -> Result<(), CliError> {
     let index = std::env::var(WORKER_INDEX_ENV).unwrap_or_else(|_| "?".into());
     let out = protocol_output().map_err(|e| CliError::Runtime(format!("worker stdout: {e}")))?;
     let mut out = BufWriter::new(out);
-    let mut input = BufReader::new(std::io::stdin().lock());
-    let mut worker = Worker {
-        sessions: HashMap::new(),
-        templates: Vec::new(),
-    };
+    let mut input = BufReader::new(std::io::stdin());
+    let mut worker = Worker::default();
     tracing::debug!(worker = %index, pid = std::process::id(), "solver worker started");
     if std::env::var(WORKER_SEED_ENV).is_ok_and(|v| v == "1") {
         worker.seed_default_templates(&index);
     }
-    loop {
-        let body = match wire::read_frame_sync(&mut input) {
-            Ok(Some(b)) => b,
-            Ok(None) => break,
-            Err(e) => return Err(CliError::Runtime(format!("worker stdin: {e}"))),
-        };
+    // Requests are read on a thread of their own, so that a `Cancel` for the
+    // running one is seen while it solves.
+    let gate = Arc::new(CancelGate::default());
+    freepush_ipopt::watch_cancel_flag(Some(gate.flag.clone()));
+    let (requests, inbox) = std::sync::mpsc::sync_channel::<Result<wire::Request, String>>(16);
+    {
+        let gate = gate.clone();
+        std::thread::Builder::new()
+            .name("requests".into())
+            .spawn(move || read_requests(&mut input, &gate, &requests))
+            .map_err(|e| CliError::Runtime(format!("worker: starting its reader: {e}")))?;
+    }
+    for req in inbox {
+        let req = req.map_err(CliError::Runtime)?;
         let started = Instant::now();
-        let req = wire::Request::decode(body.as_slice())
-            .map_err(|e| CliError::Runtime(format!("worker: undecodable request: {e}")))?;
         let Some(body) = req.body else {
             continue;
         };
+        gate.start(req.id);
         let answer = catch_unwind(AssertUnwindSafe(|| worker.handle(body))).unwrap_or_else(|p| {
             Some(response::Body::Error(failure(
                 FailureKind::Internal,
                 format!("worker panicked: {}", panic_message(&p)),
             )))
         });
+        gate.finish();
         let Some(mut answer) = answer else {
             continue;
         };
@@ -377,10 +498,7 @@ mod tests {
     use super::*;
 
     fn worker(delay_periods: usize) -> Worker {
-        let mut w = Worker {
-            sessions: HashMap::new(),
-            templates: Vec::new(),
-        };
+        let mut w = Worker::default();
         let mut config = Config::default();
         config.mpc.delay_periods = delay_periods;
         // No deadline cuts a solve: the same problem gives the same plan.
@@ -425,10 +543,7 @@ mod tests {
 
     #[test]
     fn sessions_of_the_default_configuration_share_the_seeded_templates() {
-        let mut w = Worker {
-            sessions: HashMap::new(),
-            templates: Vec::new(),
-        };
+        let mut w = Worker::default();
         w.seed_default_templates("test");
         assert_eq!(w.templates.len(), 1);
         let seeded = w.templates[0].1.clone();
@@ -453,10 +568,7 @@ mod tests {
 
     #[test]
     fn a_session_opens_with_its_goal_tolerance() {
-        let mut w = Worker {
-            sessions: HashMap::new(),
-            templates: Vec::new(),
-        };
+        let mut w = Worker::default();
         let open = |session, goal_tolerance| wire::Open {
             session,
             config: Some(Config::default().to_proto()),
