@@ -3,8 +3,11 @@
 //! reply until they have sent them all, while a fifth, well-behaved robot
 //! on the same connection steps at 10 Hz. Every flooded observation is
 //! answered or counted in `dropped_observations`, the newest is answered
-//! last, each flooding stream ends OK or with RESOURCE_EXHAUSTED naming
-//! the limit it broke, and the robot misses no reply.
+//! last, each flooding stream ends OK, and the robot misses no reply.
+//! Each flooded observation travels in a DATA frame of its own, as
+//! grpcio sends them: that used up h2's budget of small unread frames and
+//! closed the whole connection (GOAWAY ENHANCE_YOUR_CALM) while the server
+//! read streams at a capped rate.
 
 use std::time::{Duration, Instant};
 
@@ -16,7 +19,6 @@ use freepush_proto::v1::free_push_client::FreePushClient;
 use pb::control_request::Msg;
 use tokio_stream::wrappers::ReceiverStream;
 use tonic::transport::Channel;
-use tonic::Code;
 
 /// Observations each flooding stream sends.
 const FLOOD: u64 = 5_000;
@@ -51,33 +53,38 @@ struct Flooded {
 async fn flood(mut grpc: FreePushClient<Channel>, k: usize) -> Flooded {
     let config = pb::Config::default();
     let model = effective(&config).model();
-    let (tx, rx) = tokio::sync::mpsc::channel(64);
     let mut setup = session_config(&config, goal_ahead(&config, 20.0, 0.0), "flooder");
     setup.include_plan = true;
+    // As fast as the transport takes them, each observation in a DATA
+    // frame of its own (as grpcio sends them): the producer yields after
+    // each, so the request stream is found empty and each message flushed.
+    let (tx, rx) = tokio::sync::mpsc::channel(64);
     tx.send(pb::ControlRequest {
         msg: Some(Msg::Config(setup)),
     })
     .await
     .unwrap();
+    let producer = tokio::spawn(async move {
+        for seq in 0..FLOOD {
+            let o = observation(&model, &START, seq as f64 * 1e-3, seq);
+            let msg = pb::ControlRequest {
+                msg: Some(Msg::Observation(o)),
+            };
+            if tx.send(msg).await.is_err() {
+                return seq;
+            }
+            tokio::task::yield_now().await;
+        }
+        FLOOD
+    });
     let mut replies = grpc
         .control(ReceiverStream::new(rx))
         .await
         .expect("the flooder's stream opens")
         .into_inner();
-    let mut sent = 0;
-    for seq in 0..FLOOD {
-        let o = observation(&model, &START, seq as f64 * 1e-3, seq);
-        let msg = pb::ControlRequest {
-            msg: Some(Msg::Observation(o)),
-        };
-        // The server may end the stream; its status comes with the replies.
-        if tx.send(msg).await.is_err() {
-            break;
-        }
-        sent += 1;
-    }
+    // Replies are read only once every observation is sent.
+    let sent = producer.await.unwrap();
     eprintln!("flooder {k}: sent {sent}");
-    drop(tx);
     let mut run = Flooded {
         sent,
         answered: Vec::new(),
@@ -154,13 +161,8 @@ async fn four_flooding_streams_cost_only_themselves() {
             run.ended
         );
         assert_eq!(run.sent, FLOOD, "flooder {k}");
-        match &run.ended {
-            None => {}
-            Some(s) => {
-                assert_eq!(s.code(), Code::ResourceExhausted, "flooder {k}: {s:?}");
-                panic!("flooder {k}: {s:?}");
-            }
-        }
+        // Nothing here breaks a limit of the server's: every stream ends OK.
+        assert!(run.ended.is_none(), "flooder {k}: {:?}", run.ended);
         assert_eq!(
             run.answered.len() as u64 + run.dropped,
             FLOOD,
@@ -174,8 +176,14 @@ async fn four_flooding_streams_cost_only_themselves() {
     }
     let seen = good.await.unwrap();
     let misses = seen.iter().filter(|s| s.2).count();
-    eprintln!("robot: {} replies, {misses} missed", seen.len());
+    let max_ms = seen.iter().map(|s| s.1).fold(0.0, f64::max);
+    eprintln!(
+        "robot: {} replies, {misses} missed, server time max {max_ms:.2} ms",
+        seen.len()
+    );
+    // Every observation answered (checked as it went), each by its budget.
     assert!(seen.len() >= 100, "{}", seen.len());
+    assert!(max_ms <= 50.0 + 2.0, "{max_ms} ms");
     let panics = server.panics();
     assert!(panics.is_empty(), "{panics:#?}");
 }

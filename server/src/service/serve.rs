@@ -350,6 +350,8 @@ async fn start_grpc(
 
     let incoming = tonic::transport::server::TcpIncoming::from(listener).with_nodelay(Some(true));
     let server = tonic::transport::Server::builder()
+        .initial_stream_window_size(super::session::STREAM_WINDOW_BYTES)
+        .initial_connection_window_size(super::session::CONNECTION_WINDOW_BYTES)
         .add_service(health_service)
         .add_service(reflection_v1)
         .add_service(reflection_v1alpha)

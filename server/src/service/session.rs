@@ -15,7 +15,15 @@
 //! A client that floods its stream costs the front process the decoding of
 //! every message, so a stream is read at most [`READ_RATE`] messages per
 //! second (bursts of [`READ_BURST`]); beyond that the messages wait in the
-//! transport and HTTP/2 flow control holds the client back. Nothing is
+//! transport and HTTP/2 flow control holds the client back. For that to
+//! hold, a stream's flow-control window is small ([`STREAM_WINDOW_BYTES`])
+//! and the connection's large ([`CONNECTION_WINDOW_BYTES`]): h2 also keeps a
+//! budget of small unread DATA frames per connection (half its window) and
+//! closes the whole connection with ENHANCE_YOUR_CALM
+//! (`too_many_data_frames`) when it runs out. With hyper's 1 MiB windows,
+//! four streams flooding an observation per frame (as grpcio sends them)
+//! used it up within 0.3 s and took every stream of their connection with
+//! them. Nothing is
 //! solved for a client that has gone: the loop checks the reply stream
 //! before each step and withdraws a step still waiting for its worker when
 //! the client leaves ([`super::pool`] drops it unsent).
@@ -70,6 +78,20 @@ pub const READ_BURST: f64 = 100.0;
 /// tokio's timer fires up to a millisecond after its instant (it counts
 /// whole milliseconds), and the fallback must still leave by the budget.
 pub const TIMER_LEAD: Duration = Duration::from_millis(1);
+
+/// The HTTP/2 flow-control window of each stream, bytes: what a client may
+/// send on a stream beyond what the server has read (about 160
+/// observations). It bounds the small DATA frames one flooding stream
+/// leaves unread, so that their framing cost (h2 charges `256 - size`
+/// bytes per frame under 256) stays far within the connection's budget.
+pub const STREAM_WINDOW_BYTES: u32 = 16 << 10;
+
+/// The HTTP/2 flow-control window of each connection, bytes. h2's budget
+/// of small unread frames is half of it (8 MiB): more than 200 streams
+/// ([`STREAM_WINDOW_BYTES`] each) full of 100-byte frames (an observation
+/// and its gRPC prefix) cost. What a connection may leave unread is
+/// bounded by its streams' windows, not by this.
+pub const CONNECTION_WINDOW_BYTES: u32 = 16 << 20;
 
 /// A token bucket: how long to wait before reading the next message.
 struct ReadRate {
