@@ -8,7 +8,9 @@
 //! A robot whose session the server refuses with `RESOURCE_EXHAUSTED`
 //! (admission control, or `--max-sessions`) before any reply is counted as
 //! refused, not as an error: the report says how many were admitted, and
-//! the misses are those of the admitted ones.
+//! the misses are those of the admitted ones. Given several servers, a
+//! robot refused by one (or that cannot reach it) is placed on the next
+//! ([`session::place`]); it is refused only when every server refused it.
 
 use std::collections::BTreeMap;
 use std::time::{Duration, Instant};
@@ -22,7 +24,7 @@ use freepush_plant::{goal_from_pose, Plant, PlantKind, PlantSettings};
 use freepush_proto::latency::Latencies;
 
 use crate::config::{self, SessionConfigBuilder};
-use crate::Client;
+use crate::{session, Client};
 
 /// What to run.
 #[derive(Debug, Clone)]
@@ -81,6 +83,8 @@ pub struct LoadReport {
     pub goal_change_to_plan_ms: pb::LatencySummary,
     /// Per robot: its replies and its deadline misses, in session order.
     pub robots: Vec<RobotLine>,
+    /// Sessions each server took, in the order the servers were given.
+    pub admitted_per_server: Vec<u64>,
 }
 
 /// One robot's line of the report.
@@ -92,6 +96,8 @@ pub struct RobotLine {
     pub on_time_share: f64,
     pub goals_reached: u64,
     pub refused: bool,
+    /// The index of the server that took its session.
+    pub server: Option<usize>,
     pub error: Option<String>,
 }
 
@@ -110,6 +116,8 @@ struct RobotResult {
     error: Option<String>,
     /// The server refused the session with RESOURCE_EXHAUSTED (its message).
     refused: Option<String>,
+    /// The index of the server that took the session.
+    placed_on: Option<usize>,
     goals_reached: u64,
     /// Replies with a fresh plan made in time.
     on_time: u64,
@@ -160,7 +168,7 @@ fn bearing(i: usize, k: u64) -> f64 {
     -40.0 + 80.0 * u
 }
 
-async fn robot(client: Client, i: usize, options: LoadOptions, end: Instant) -> RobotResult {
+async fn robot(clients: &[Client], i: usize, options: LoadOptions, end: Instant) -> RobotResult {
     let mut out = RobotResult::default();
     tokio::time::sleep(
         options
@@ -199,13 +207,29 @@ async fn robot(client: Client, i: usize, options: LoadOptions, end: Instant) -> 
         .config(options.config.clone())
         .session_name(format!("load-{i}"))
         .build();
-    let session = match client.session(session_config).await {
-        Ok(s) => s,
+    // The first exchange places the session: on the next server while
+    // one refuses it (full) or cannot be reached.
+    let first_sent = Instant::now();
+    let placed = session::place(
+        clients,
+        i % clients.len(),
+        session_config,
+        observation_msg(0, &plant.observe()),
+    )
+    .await;
+    let (session, first_reply, server) = match placed {
+        Ok(p) => p,
         Err(e) => {
             out.fail(e);
             return out;
         }
     };
+    out.placed_on = Some(server);
+    out.observations += 1;
+    out.round_trip.record(first_sent.elapsed());
+    let mut goal_changed: Option<Instant> = None;
+    out.reply(&first_reply, &mut goal_changed);
+    let mut command = (first_reply.v, first_reply.omega);
     let (mut tx, mut rx) = session.split();
     // Independent robots do not tick in step: spread the sessions' phases
     // evenly over one period instead of sending every observation at once.
@@ -213,17 +237,13 @@ async fn robot(client: Client, i: usize, options: LoadOptions, end: Instant) -> 
     let mut interval = tokio::time::interval_at(tokio::time::Instant::now() + phase, period);
     interval.set_missed_tick_behavior(MissedTickBehavior::Skip);
     let mut sent_at: BTreeMap<u64, Instant> = BTreeMap::new();
-    let mut command = (0.0, 0.0);
-    let mut seq = 0u64;
-    let mut goal_changed: Option<Instant> = None;
+    let mut seq = 1u64;
     let end = tokio::time::Instant::from_std(end);
     loop {
         tokio::select! {
             _ = tokio::time::sleep_until(end) => break,
             _ = interval.tick() => {
-                if seq > 0 {
-                    plant.step(command.0, command.1);
-                }
+                plant.step(command.0, command.1);
                 let p = plant.object_pose();
                 if (p[0] - goal.x).hypot(p[1] - goal.y) <= tolerance {
                     out.goals_reached += 1;
@@ -285,12 +305,18 @@ async fn robot(client: Client, i: usize, options: LoadOptions, end: Instant) -> 
     out
 }
 
-/// Runs the load and summarises it.
-pub async fn run(client: &Client, options: LoadOptions) -> LoadReport {
+/// Runs the load over `clients` (robot i starts on server i mod n and is
+/// placed on the next while one refuses it, [`session::place`]) and
+/// summarises it.
+pub async fn run(clients: &[Client], options: LoadOptions) -> LoadReport {
     let start = Instant::now();
     let end = start + options.duration;
     let tasks: Vec<_> = (0..options.sessions)
-        .map(|i| tokio::spawn(robot(client.clone(), i, options.clone(), end)))
+        .map(|i| {
+            let clients = clients.to_vec();
+            let options = options.clone();
+            tokio::spawn(async move { robot(&clients, i, options, end).await })
+        })
         .collect();
     let mut results = Vec::new();
     for t in tasks {
@@ -339,6 +365,9 @@ pub async fn run(client: &Client, options: LoadOptions) -> LoadReport {
         goals_reached: results.iter().map(|r| r.goals_reached).sum(),
         on_time_share: share(results.iter().map(|r| r.on_time).sum(), replies),
         goal_change_to_plan_ms: all(|r| &r.goal_change_to_plan),
+        admitted_per_server: (0..clients.len())
+            .map(|k| results.iter().filter(|r| r.placed_on == Some(k)).count() as u64)
+            .collect(),
         robots: results
             .iter()
             .enumerate()
@@ -349,6 +378,7 @@ pub async fn run(client: &Client, options: LoadOptions) -> LoadReport {
                 on_time_share: share(r.on_time, r.replies),
                 goals_reached: r.goals_reached,
                 refused: r.refused.is_some(),
+                server: r.placed_on,
                 error: r.error.clone(),
             })
             .collect(),

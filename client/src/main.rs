@@ -168,6 +168,8 @@ enum Command {
     Config,
     /// Real-time load: M robots, each its own stream and plant (loopback only).
     Load {
+        /// Server address, or several separated by commas: a robot refused
+        /// by one (RESOURCE_EXHAUSTED) or that cannot reach it goes on to the next.
         #[arg(long, env = "FREEPUSH_SERVER", default_value = freepush_client::DEFAULT_ADDRESS)]
         server: String,
         /// Concurrent robots.
@@ -675,16 +677,32 @@ async fn run(command: Command, local: Option<String>) -> Result<bool, Failure> {
             json,
             conn,
         } => {
-            let address = freepush_client::normalize_address(&server)?;
-            if !load::is_loopback(&address) {
-                return Err(Failure::Usage(format!(
-                    "load runs against a loopback server only, not {address}"
-                )));
+            // Several servers: comma-separated (robots refused by one go on
+            // to the next).
+            let mut clients = Vec::new();
+            for one in server.split(',') {
+                let address = freepush_client::normalize_address(one.trim())?;
+                if !load::is_loopback(&address) {
+                    return Err(Failure::Usage(format!(
+                        "load runs against a loopback server only, not {address}"
+                    )));
+                }
+                // One that cannot be reached is left out: its robots are
+                // placed on the others.
+                match connect(&address, conn.options(3)).await {
+                    Ok(c) => clients.push(c),
+                    Err(e) if server.contains(',') => eprintln!("load: leaving out {address}: {e}"),
+                    Err(e) => return Err(e.into()),
+                }
             }
+            let Some(client) = clients.first() else {
+                return Err(Failure::Runtime(format!(
+                    "load: no server of {server} could be reached"
+                )));
+            };
             let config = load_config(config.as_ref())?;
-            let client = connect(&address, conn.options(3)).await?;
             let report = load::run(
-                &client,
+                &clients,
                 load::LoadOptions {
                     sessions: sessions as usize,
                     rate_hz: rate,
@@ -712,6 +730,9 @@ async fn run(command: Command, local: Option<String>) -> Result<bool, Failure> {
                     "admitted {} of {}, refused {} (RESOURCE_EXHAUSTED)",
                     report.admitted, report.sessions, report.refused
                 );
+                if clients.len() > 1 {
+                    println!("admitted per server: {:?}", report.admitted_per_server);
+                }
                 for m in &report.refusal_messages {
                     println!("refused: {m}");
                 }

@@ -30,6 +30,13 @@
 //! For full-duplex use (observations at a fixed rate while replies arrive
 //! on their own time) [`Session::split`] gives a sender and a receiver
 //! half; those do not reconnect.
+//!
+//! # Several servers
+//!
+//! [`place`] opens a session on the first of several servers that takes
+//! it: a server that refuses it with `RESOURCE_EXHAUSTED` (full) or cannot
+//! be reached is skipped, and the next one is sent the configuration, the
+//! goal and the first observation again.
 
 use std::time::Duration;
 
@@ -92,6 +99,49 @@ async fn open_stream(
         .await
         .map_err(|_| Error::Timeout(timeout))??;
     Ok((tx, response.into_inner()))
+}
+
+/// Whether a session that failed with `e` before its first reply may be
+/// placed on another server: this one is full (RESOURCE_EXHAUSTED: its
+/// admission control or `--max-sessions`), or could not be reached. Any
+/// other answer (a bad configuration) would be the same everywhere.
+pub fn try_elsewhere(e: &Error) -> bool {
+    e.code() == Some(tonic::Code::ResourceExhausted)
+        || e.is_transport()
+        || matches!(e, Error::Timeout(_))
+}
+
+/// Places a session on one of several servers: opens it with `config` on
+/// `clients[first]`, and while a server refuses it with
+/// RESOURCE_EXHAUSTED or cannot be reached ([`try_elsewhere`]), on the
+/// next one (wrapping around), sending the configuration and goal again
+/// and `observation` as the first step. Returns the session, the reply to
+/// `observation`, and the index of the client that took it; the last
+/// server's error when none did.
+pub async fn place(
+    clients: &[Client],
+    first: usize,
+    config: pb::SessionConfig,
+    observation: pb::Observation,
+) -> Result<(Session, pb::ControlReply, usize)> {
+    let mut last = Error::Input("no server to place the session on".into());
+    for k in 0..clients.len() {
+        let index = (first + k) % clients.len();
+        let attempt = async {
+            let mut session = Session::open(clients[index].clone(), config.clone()).await?;
+            // A refusal must move the session, not reconnect it here.
+            session.set_reconnect(false);
+            let reply = session.step(observation).await?;
+            session.set_reconnect(true);
+            Ok::<_, Error>((session, reply))
+        };
+        match attempt.await {
+            Ok((session, reply)) => return Ok((session, reply, index)),
+            Err(e) if try_elsewhere(&e) => last = e,
+            Err(e) => return Err(e),
+        }
+    }
+    Err(last)
 }
 
 impl Session {
