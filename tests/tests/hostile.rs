@@ -8,8 +8,16 @@
 //! longest budget and Simulates that are cancelled or too long for their
 //! compute budget run beside it. Afterwards the server is alive, its log
 //! has no panic, its books agree with the truth, its memory has not grown
-//! much, nothing is solved for clients that have gone, and the good robot
-//! missed at most 1 % of its deadlines.
+//! much, and nothing is solved for clients that have gone.
+//!
+//! The good robot is judged by the server's own account, so that the test
+//! fails for a defect and not for a busy machine: every observation is
+//! answered, every reply leaves within its budget (plus 2 ms) of receipt
+//! by its `server_time_us`, and its missed deadlines (fallbacks) while the
+//! hostile load runs are no more than the same run's baseline, the robot
+//! alone, explains ([`misses_explained`]). With `FREEPUSH_TEST_HOG=1` the
+//! whole test runs beside a busy neighbour (a `yes > /dev/null` per core,
+//! [`Hog`]).
 
 use std::future::Future;
 use std::time::{Duration, Instant};
@@ -29,7 +37,22 @@ use tonic::transport::Channel;
 use tonic::Code;
 
 /// How long the good robot streams, s (the hostile corpus runs within).
-const GOOD_SECONDS: f64 = 40.0;
+const GOOD_SECONDS: f64 = 48.0;
+/// How long it streams alone first, s: the baseline it is judged against.
+const BASELINE_SECONDS: f64 = 8.0;
+/// Its step budget (the default `mpc.deadline_ms`) and how late past it a
+/// reply may leave, ms.
+const GOOD_BUDGET_MS: f64 = 50.0;
+const REPLY_SLACK_MS: f64 = 2.0;
+/// The good robot's misses under the hostile load that its baseline
+/// explains: its baseline rate over `replies`, plus three standard
+/// deviations of that count (binomial, the rate taken as at least 1 %:
+/// a baseline of 80 replies without a miss does not show a rate of 0).
+fn misses_explained(replies: usize, base_misses: usize, base_replies: usize) -> f64 {
+    let p = base_misses as f64 / base_replies.max(1) as f64;
+    let n = replies as f64;
+    n * p + 3.0 * (n * p.max(0.01) * (1.0 - p)).sqrt()
+}
 /// The good robot's horizon (see [`good_robot`]).
 const GOOD_HORIZON: u32 = 20;
 const WORKERS: &str = "2";
@@ -40,6 +63,56 @@ struct GoodRun {
     replies: usize,
     misses: usize,
     server_ms: Vec<f64>,
+    /// Per reply: when its observation was sent (since the robot's start)
+    /// and whether it missed its deadline.
+    timeline: Vec<(Duration, bool)>,
+}
+
+impl GoodRun {
+    /// Replies and misses of the observations sent in `[from, to)`.
+    fn window(&self, from: Duration, to: Duration) -> (usize, usize) {
+        let inside: Vec<_> = self
+            .timeline
+            .iter()
+            .filter(|(t, _)| *t >= from && *t < to)
+            .collect();
+        (inside.len(), inside.iter().filter(|(_, m)| *m).count())
+    }
+}
+
+/// A busy neighbour: one `yes > /dev/null` per core for as long as it
+/// lives (killed when dropped, and with the test process if that dies).
+struct Hog(Vec<std::process::Child>);
+
+impl Hog {
+    fn start() -> Self {
+        use std::os::unix::process::CommandExt;
+        let cores = std::thread::available_parallelism().map_or(2, |n| n.get());
+        Hog((0..cores)
+            .map(|_| {
+                let mut cmd = std::process::Command::new("yes");
+                cmd.stdout(std::process::Stdio::null());
+                // SAFETY: prctl is async-signal-safe; nothing else runs
+                // between fork and exec.
+                unsafe {
+                    cmd.pre_exec(|| {
+                        libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGKILL);
+                        Ok(())
+                    });
+                }
+                cmd.spawn().expect("start a CPU hog")
+            })
+            .collect())
+    }
+}
+
+impl Drop for Hog {
+    fn drop(&mut self) {
+        for c in &mut self.0 {
+            let _ = c.kill();
+            let _ = c.wait();
+        }
+    }
 }
 
 /// A 10 Hz closed loop on the model plant with the default 50 ms budget,
@@ -65,10 +138,12 @@ async fn good_robot(mut grpc: FreePushClient<Channel>, seconds: f64) -> GoodRun 
         replies: 0,
         misses: 0,
         server_ms: Vec::new(),
+        timeline: Vec::new(),
     };
     let mut seq = 0;
     while Instant::now() < end {
         ticker.tick().await;
+        let sent = started.elapsed();
         s.send(Msg::Observation(observe(&plant, seq))).await;
         let r = s
             .next()
@@ -90,6 +165,7 @@ async fn good_robot(mut grpc: FreePushClient<Channel>, seconds: f64) -> GoodRun 
             );
         }
         run.server_ms.push(r.server_time_us as f64 / 1e3);
+        run.timeline.push((sent, r.deadline_missed));
         plant.step(r.v, r.omega);
         seq += 1;
     }
@@ -923,6 +999,10 @@ where
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn hostile_requests_and_load_leave_the_server_and_a_good_robot_unharmed() {
+    // Beside a busy neighbour when asked (FREEPUSH_TEST_HOG=1).
+    let _hog = std::env::var("FREEPUSH_TEST_HOG")
+        .is_ok_and(|v| v == "1")
+        .then(Hog::start);
     let test_started = Instant::now();
     let max_sessions = MAX_SESSIONS.to_string();
     let server = std::sync::Arc::new(Server::start(&[
@@ -933,6 +1013,7 @@ async fn hostile_requests_and_load_leave_the_server_and_a_good_robot_unharmed() 
     ]));
     let client = server.client().await;
     let workers_before = server.workers();
+    let good_started = Instant::now();
     let good = spawn(good_robot(server.grpc().await, GOOD_SECONDS));
     // Warmed up: the good robot's session is there and solving.
     assert!(
@@ -942,6 +1023,12 @@ async fn hostile_requests_and_load_leave_the_server_and_a_good_robot_unharmed() 
         .await
     );
     let rss_before = server.rss_bytes();
+    // The baseline: the robot alone.
+    tokio::time::sleep(
+        Duration::from_secs_f64(BASELINE_SECONDS).saturating_sub(good_started.elapsed()),
+    )
+    .await;
+    let hostile_from = good_started.elapsed();
 
     // 1. The corpus of bad requests.
     let t = Instant::now();
@@ -1031,6 +1118,7 @@ async fn hostile_requests_and_load_leave_the_server_and_a_good_robot_unharmed() 
     assert_eq!(status.code(), Code::ResourceExhausted, "{status:?}");
     assert!(took < Duration::from_secs(20), "{took:?}");
     eprintln!("hostile load: {:?}", t.elapsed());
+    let hostile_to = good_started.elapsed();
 
     // 3. The books: only the good robot is left, and nothing is solved for
     // the clients that have gone.
@@ -1107,11 +1195,32 @@ async fn hostile_requests_and_load_leave_the_server_and_a_good_robot_unharmed() 
         "{}",
         run.replies
     );
+    // By the server's own account: every reply on time...
+    let late: Vec<_> = run
+        .server_ms
+        .iter()
+        .filter(|ms| **ms > GOOD_BUDGET_MS + REPLY_SLACK_MS)
+        .collect();
     assert!(
-        run.misses * 100 <= run.replies,
-        "the good robot missed {} of {} deadlines",
-        run.misses,
-        run.replies
+        late.is_empty(),
+        "good robot replies past {GOOD_BUDGET_MS} + {REPLY_SLACK_MS} ms of receipt: {late:?}"
+    );
+    // ...and no more fallbacks under the hostile load than alone.
+    let (base_replies, base_misses) = run.window(Duration::ZERO, hostile_from);
+    let (load_replies, load_misses) = run.window(hostile_from, hostile_to);
+    let rate = |m: usize, n: usize| 100.0 * m as f64 / n.max(1) as f64;
+    eprintln!(
+        "good robot misses: baseline {base_misses} of {base_replies} ({:.1} %), \
+         under hostile load {load_misses} of {load_replies} ({:.1} %)",
+        rate(base_misses, base_replies),
+        rate(load_misses, load_replies)
+    );
+    assert!(base_replies >= 50, "{base_replies}");
+    let explained = misses_explained(load_replies, base_misses, base_replies);
+    assert!(
+        load_misses as f64 <= explained,
+        "the hostile load cost the good robot deadlines: {load_misses} of {load_replies} \
+         (the baseline, {base_misses} of {base_replies} alone, explains {explained:.1})"
     );
     let rss_after = server.rss_bytes();
     eprintln!(
@@ -1139,5 +1248,5 @@ async fn hostile_requests_and_load_leave_the_server_and_a_good_robot_unharmed() 
     let panics = server.panics();
     assert!(panics.is_empty(), "the server panicked: {panics:#?}");
     eprintln!("hostile test: {:?}", test_started.elapsed());
-    assert!(test_started.elapsed() < Duration::from_secs(90));
+    assert!(test_started.elapsed() < Duration::from_secs(120));
 }

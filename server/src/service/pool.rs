@@ -601,6 +601,12 @@ impl Pool {
             placing: Mutex::new(()),
             interval_cost_ms: Mutex::new(None),
         });
+        if raise_front_priority() {
+            tracing::debug!(
+                nice = FRONT_NICE,
+                "the front's threads run at a raised priority"
+            );
+        }
         let mut ready = Vec::new();
         for slot in &pool.slots {
             let (tx, rx) = oneshot::channel();
@@ -962,6 +968,40 @@ pub(crate) fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
     m.lock().unwrap_or_else(|p| p.into_inner())
 }
 
+/// Nice value of the solver workers: below the front's (0, or
+/// [`FRONT_NICE`]), so that on a loaded machine the front's replies, its
+/// fallbacks at a step's budget above all, do not wait behind the solves.
+/// Beside a CPU hog on both cores (tests/hostile.rs, FREEPUSH_TEST_HOG=1,
+/// front at -5): workers at 0 let replies leave up to 237 ms after receipt
+/// (20 misses of 480), at 2 within 50.7 ms (11 misses); one run each.
+pub const WORKER_NICE: libc::c_int = 2;
+
+/// Nice value the front's threads are raised to when the process may (it
+/// needs `CAP_SYS_NICE`; without it they stay at 0): a reply due at its
+/// budget then goes before busy neighbours' work. Beside a CPU hog on both
+/// cores the front sent fallbacks up to 15 ms past their budget at nice 0.
+pub const FRONT_NICE: libc::c_int = -5;
+
+/// Raises every thread of this (the front) process to [`FRONT_NICE`], best
+/// effort (Linux: a nice value is per thread); true if it was allowed.
+pub fn raise_front_priority() -> bool {
+    let Ok(tasks) = std::fs::read_dir("/proc/self/task") else {
+        return false;
+    };
+    let mut raised = true;
+    for t in tasks.flatten() {
+        if let Some(tid) = t
+            .file_name()
+            .to_str()
+            .and_then(|s| s.parse::<libc::id_t>().ok())
+        {
+            // SAFETY: setpriority on a thread of this process.
+            raised &= unsafe { libc::setpriority(libc::PRIO_PROCESS, tid, FRONT_NICE) } == 0;
+        }
+    }
+    raised
+}
+
 /// Starts a worker; `first` is the slot's first one. Only the first
 /// seeds templates: a restarted worker would keep the sessions pinned to
 /// it waiting for its seeding.
@@ -978,6 +1018,14 @@ fn spawn_worker(pool: &Pool, slot: &Slot, first: bool) -> std::io::Result<Child>
     }
     if !first {
         cmd.env(WORKER_SEED_ENV, "0");
+    }
+    // SAFETY: setpriority is async-signal-safe; nothing else runs between
+    // fork and exec. Best effort: a failure leaves the front's nice value.
+    unsafe {
+        cmd.pre_exec(|| {
+            libc::setpriority(libc::PRIO_PROCESS, 0, WORKER_NICE);
+            Ok(())
+        });
     }
     cmd.spawn()
 }
