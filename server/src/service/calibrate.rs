@@ -7,6 +7,12 @@
 //! session's demand is its step rate times its *mean* step time, and the
 //! measured cost that follows the calibration is a running mean too.
 //!
+//! Steps are priced by the CPU time the worker spent on them, not their
+//! wall time: the wall time grows with whatever else the machine runs in
+//! those 1.5 s, and moved the calibration 2x between five fresh starts
+//! (admitting 4 to 10 of 40 robots); CPU time is the machine's speed. Once
+//! sessions are measured, their demand (wall time) takes over.
+//!
 //! Without it, robots that arrive together on a fresh server are admitted
 //! on a fixed guess ([`super::capacity::DEFAULT_INTERVAL_COST_MS`]), chosen
 //! for a machine loaded by other work. On a quiet machine that guess
@@ -88,7 +94,6 @@ async fn run(pool: &Arc<Pool>, index: usize) -> Result<Vec<f64>, String> {
     for k in 0..STEPS {
         let obs = plant.observe();
         let estimate = model.estimate(&obs, previous.as_ref().map(|(o, e)| (o, e)));
-        let sent = Instant::now();
         let answer = pin
             .call(request::Body::Step(wire::Step {
                 session,
@@ -99,12 +104,11 @@ async fn run(pool: &Arc<Pool>, index: usize) -> Result<Vec<f64>, String> {
             }))
             .await
             .map_err(|e| e.to_string())?;
-        let took = sent.elapsed();
         let response::Body::Stepped(r) = answer else {
             return Err(format!("unexpected answer to a step: {answer:?}"));
         };
         if k as u64 > WARM_AFTER_STEPS {
-            times.push(took.as_secs_f64() * 1e3 / horizon);
+            times.push(r.cpu_time_ns as f64 / 1e6 / horizon);
         }
         plant.step(r.v, r.omega);
         previous = Some((obs, estimate));

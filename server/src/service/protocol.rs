@@ -231,6 +231,22 @@ pub struct StepResult {
     /// worker has ([`super::session`]).
     #[prost(double, repeated, tag = "18")]
     pub ahead: Vec<f64>,
+    /// CPU time the worker's thread spent on the request, ns: unlike the
+    /// wall time, it does not grow when the machine's other work takes the
+    /// core (the start-up calibration prices steps by it).
+    #[prost(uint64, tag = "19")]
+    pub cpu_time_ns: u64,
+}
+
+/// The calling thread's CPU time (`CLOCK_THREAD_CPUTIME_ID`), ns.
+pub fn thread_cpu_ns() -> u64 {
+    let mut ts = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: `ts` is a valid out-pointer; the clock exists on Linux.
+    unsafe { libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut ts) };
+    ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
 }
 
 #[derive(Clone, Copy, PartialEq, Eq, Debug, prost::Enumeration)]

@@ -114,6 +114,7 @@ fn step_result(out: &StepOutput, include_plan: bool) -> wire::StepResult {
         friction_mu_estimate: out.friction_mu.unwrap_or(0.0),
         delay_periods: out.delay_periods as u32,
         ahead: Vec::new(),
+        cpu_time_ns: 0,
     }
 }
 
@@ -464,6 +465,7 @@ pub fn worker_main() -> Result<(), CliError> {
     for req in inbox {
         let req = req.map_err(CliError::Runtime)?;
         let started = Instant::now();
+        let cpu_started = wire::thread_cpu_ns();
         let Some(body) = req.body else {
             continue;
         };
@@ -480,6 +482,7 @@ pub fn worker_main() -> Result<(), CliError> {
         };
         if let response::Body::Stepped(s) = &mut answer {
             s.handle_time_ns = u64::try_from(started.elapsed().as_nanos()).unwrap_or(u64::MAX);
+            s.cpu_time_ns = wire::thread_cpu_ns().saturating_sub(cpu_started);
         }
         let frame = wire::frame(&wire::Response {
             id: req.id,
