@@ -74,9 +74,11 @@ pub const READ_RATE: f64 = 1000.0;
 /// Messages read at once beyond [`READ_RATE`] (a burst after a pause).
 pub const READ_BURST: f64 = 100.0;
 
-/// How long before a step's budget ends the front's reply timer is set:
-/// tokio's timer fires up to a millisecond after its instant (it counts
-/// whole milliseconds), and the fallback must still leave by the budget.
+/// How long before a step's budget ends the front's reply timer is set
+/// (at most a tenth of the budget, so that a budget of a few ms still
+/// leaves the worker most of it): tokio's timer fires up to a millisecond
+/// after its instant (it counts whole milliseconds), and the fallback must
+/// still leave by the budget.
 pub const TIMER_LEAD: Duration = Duration::from_millis(1);
 
 /// The HTTP/2 flow-control window of each stream, bytes: what a client may
@@ -623,7 +625,8 @@ async fn answer(
     // The reply leaves by the budget whatever the worker does: past it
     // the fallback answers, and the worker's late result (its request goes
     // on) is only the next step's warm start.
-    let reply_by = tokio::time::Instant::from_std(p.received + budget.saturating_sub(TIMER_LEAD));
+    let lead = TIMER_LEAD.min(budget / 10);
+    let reply_by = tokio::time::Instant::from_std(p.received + budget.saturating_sub(lead));
     let Ok(result) = tokio::time::timeout_at(reply_by, call).await else {
         fall_back(&mut reply, ahead);
         tracing::debug!(
