@@ -46,8 +46,16 @@ class ServerProcess:
     """One ``freepush-server serve`` process (in its own process group, so
     its solver workers go with it)."""
 
-    def __init__(self, binary: Path, log_dir: Path, listen: str = "127.0.0.1:0", workers: int = 1):
+    def __init__(
+        self,
+        binary: Path,
+        log_dir: Path,
+        listen: str = "127.0.0.1:0",
+        workers: int = 1,
+        extra: tuple[str, ...] = (),
+    ):
         self.binary = binary
+        self.extra = extra
         self.listen = listen
         self.workers = workers
         self.log_dir = log_dir
@@ -71,6 +79,7 @@ class ServerProcess:
                     self.listen,
                     "--workers",
                     str(self.workers),
+                    *self.extra,
                 ],
                 stdout=subprocess.PIPE,
                 stderr=stderr,

@@ -26,7 +26,7 @@ from freepush.convert import (
 )
 from freepush.errors import FreepushError, InputError
 from freepush.plant import SimulatedPlant, object_pose, object_twist
-from freepush.session import Session
+from freepush.session import Session, place
 from freepush.v1 import freepush_pb2 as pb
 from freepush.v1 import freepush_pb2_grpc as pb_grpc
 
@@ -47,6 +47,7 @@ __all__ = [
     "observation",
     "pb",
     "pb_grpc",
+    "place",
     "session_config",
     "to_config",
     "to_goal",

@@ -304,3 +304,52 @@ class Session:
     def __repr__(self) -> str:
         name = self._config.session_name or "unnamed"
         return f"Session({self._client.address!r}, name={name!r}, reconnects={self._reconnects})"
+
+
+def place(
+    clients: list[Client],
+    observation: ObservationLike,
+    config: object = None,
+    goal: GoalLike | None = None,
+    *,
+    first: int = 0,
+    **session_opts: object,
+) -> tuple[Session, pb.ControlReply, int]:
+    """Opens a session on the first of several servers that takes it.
+
+    Starting at ``clients[first]`` (and wrapping around), opens a session
+    with ``config`` and ``goal`` (as :meth:`freepush.Client.session`) and
+    sends ``observation`` as its first step; a server that refuses it with
+    ``RESOURCE_EXHAUSTED`` (it is full: admission control or
+    ``--max-sessions``) or cannot be reached is skipped, and the next one is
+    sent the configuration, the goal and the observation again. Any other
+    refusal (a bad configuration) is raised at once: every server would
+    give it.
+
+    Returns:
+        The open session (it reconnects to its server after a transport
+        failure from then on), the reply to ``observation``, and the index
+        of the client that took the session.
+
+    Raises:
+        FreepushError: the last server's refusal when none took it.
+    """
+    if not clients:
+        raise FreepushError(grpc.StatusCode.INVALID_ARGUMENT, "no server to place the session on")
+    last: FreepushError | None = None
+    for k in range(len(clients)):
+        index = (first + k) % len(clients)
+        session = clients[index].session(config, goal, reconnect=False, **session_opts)  # type: ignore[arg-type]
+        try:
+            reply = session.step(observation)
+        except FreepushError as e:
+            session.close()
+            if e.code is grpc.StatusCode.RESOURCE_EXHAUSTED or e.is_transport():
+                last = e
+                continue
+            raise
+        session._reconnect = True
+        return session, reply, index
+    assert last is not None
+    raise last
+
