@@ -53,8 +53,10 @@ class ServerProcess:
         listen: str = "127.0.0.1:0",
         workers: int = 1,
         extra_args: tuple[str, ...] = (),
+        extra: tuple[str, ...] = (),
     ):
         self.binary = binary
+        self.extra = extra
         self.listen = listen
         self.workers = workers
         self.extra_args = extra_args
@@ -80,6 +82,7 @@ class ServerProcess:
                     "--workers",
                     str(self.workers),
                     *self.extra_args,
+                    *self.extra,
                 ],
                 stdout=subprocess.PIPE,
                 stderr=stderr,

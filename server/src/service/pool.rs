@@ -413,6 +413,22 @@ impl Queue {
     }
 }
 
+/// Cancels request `id` (if set) on its worker when dropped: a call whose
+/// caller went away before the answer.
+struct CancelUnanswered<'a> {
+    pool: &'a Pool,
+    slot: &'a Slot,
+    id: Option<u64>,
+}
+
+impl Drop for CancelUnanswered<'_> {
+    fn drop(&mut self) {
+        if let Some(id) = self.id {
+            self.pool.cancel_running(self.slot, |r| r.id == id);
+        }
+    }
+}
+
 /// Cuts the budget of `body` (a Plan or a step) to `slice_ms` from now.
 fn cut_to_slice(body: &mut request::Body, slice_ms: f64) {
     match body {
@@ -517,6 +533,9 @@ impl Pin {
 impl Drop for Pin {
     fn drop(&mut self) {
         lock(&self.slot.queue).close(self.session);
+        // A step of this session still solving has nobody to answer.
+        let session = Lane::Session(self.session);
+        self.pool.cancel_running(&self.slot, |r| r.lane == session);
         // Best effort: a dead or restarted worker has forgotten it anyway.
         self.pool.send_only(
             &self.slot,
@@ -582,6 +601,12 @@ impl Pool {
             placing: Mutex::new(()),
             interval_cost_ms: Mutex::new(None),
         });
+        if raise_front_priority() {
+            tracing::debug!(
+                nice = FRONT_NICE,
+                "the front's threads run at a raised priority"
+            );
+        }
         let mut ready = Vec::new();
         for slot in &pool.slots {
             let (tx, rx) = oneshot::channel();
@@ -784,12 +809,43 @@ impl Pool {
         }
         lock(&slot.queue).push(id, lane, generation, body, tx, Instant::now());
         self.pump(slot);
-        match rx.await {
+        // One-shot work whose caller goes stops solving at once; a session's
+        // step runs on (its late result is the next step's warm start) until
+        // the session itself goes ([`Pin`]'s drop).
+        let mut cancel = CancelUnanswered {
+            pool: self,
+            slot,
+            id: (lane == Lane::OneShot).then_some(id),
+        };
+        let reply = match rx.await {
             Ok(reply) => reply,
             Err(_) => Err(WorkerError::Gone(format!(
                 "solver worker {} died before answering",
                 slot.index
             ))),
+        };
+        cancel.id = None;
+        reply
+    }
+
+    /// Asks `slot`'s worker to stop the request it runs at its solver's
+    /// next iteration, if that request is `which` (the request then answers
+    /// as a deadline cut, and the worker takes the next one).
+    fn cancel_running(&self, slot: &Slot, which: impl Fn(&Running) -> bool) {
+        let q = lock(&slot.queue);
+        let Some(id) = q.running.as_ref().filter(|r| which(r)).map(|r| r.id) else {
+            return;
+        };
+        if let Some(l) = lock(&slot.live).as_ref() {
+            tracing::debug!(
+                worker = slot.index,
+                request = id,
+                "cancelling a running request"
+            );
+            let _ = l.tx.send(wire::frame(&wire::Request {
+                id: 0,
+                body: Some(request::Body::Cancel(wire::Cancel { id })),
+            }));
         }
     }
 
@@ -912,6 +968,40 @@ pub(crate) fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
     m.lock().unwrap_or_else(|p| p.into_inner())
 }
 
+/// Nice value of the solver workers: below the front's (0, or
+/// [`FRONT_NICE`]), so that on a loaded machine the front's replies, its
+/// fallbacks at a step's budget above all, do not wait behind the solves.
+/// Beside a CPU hog on both cores (tests/hostile.rs, FREEPUSH_TEST_HOG=1,
+/// front at -5): workers at 0 let replies leave up to 237 ms after receipt
+/// (20 misses of 480), at 2 within 50.7 ms (11 misses); one run each.
+pub const WORKER_NICE: libc::c_int = 2;
+
+/// Nice value the front's threads are raised to when the process may (it
+/// needs `CAP_SYS_NICE`; without it they stay at 0): a reply due at its
+/// budget then goes before busy neighbours' work. Beside a CPU hog on both
+/// cores the front sent fallbacks up to 15 ms past their budget at nice 0.
+pub const FRONT_NICE: libc::c_int = -5;
+
+/// Raises every thread of this (the front) process to [`FRONT_NICE`], best
+/// effort (Linux: a nice value is per thread); true if it was allowed.
+pub fn raise_front_priority() -> bool {
+    let Ok(tasks) = std::fs::read_dir("/proc/self/task") else {
+        return false;
+    };
+    let mut raised = true;
+    for t in tasks.flatten() {
+        if let Some(tid) = t
+            .file_name()
+            .to_str()
+            .and_then(|s| s.parse::<libc::id_t>().ok())
+        {
+            // SAFETY: setpriority on a thread of this process.
+            raised &= unsafe { libc::setpriority(libc::PRIO_PROCESS, tid, FRONT_NICE) } == 0;
+        }
+    }
+    raised
+}
+
 /// Starts a worker; `first` is the slot's first one. Only the first
 /// seeds templates: a restarted worker would keep the sessions pinned to
 /// it waiting for its seeding.
@@ -928,6 +1018,14 @@ fn spawn_worker(pool: &Pool, slot: &Slot, first: bool) -> std::io::Result<Child>
     }
     if !first {
         cmd.env(WORKER_SEED_ENV, "0");
+    }
+    // SAFETY: setpriority is async-signal-safe; nothing else runs between
+    // fork and exec. Best effort: a failure leaves the front's nice value.
+    unsafe {
+        cmd.pre_exec(|| {
+            libc::setpriority(libc::PRIO_PROCESS, 0, WORKER_NICE);
+            Ok(())
+        });
     }
     cmd.spawn()
 }

@@ -19,7 +19,7 @@ pub const MAX_FRAME: usize = 64 << 20;
 pub struct Request {
     #[prost(uint64, tag = "1")]
     pub id: u64,
-    #[prost(oneof = "request::Body", tags = "2, 3, 4, 5, 6")]
+    #[prost(oneof = "request::Body", tags = "2, 3, 4, 5, 6, 7")]
     pub body: Option<request::Body>,
 }
 
@@ -41,7 +41,19 @@ pub mod request {
         /// Answered at once by `Pong` (start-up check, overhead measurement).
         #[prost(message, tag = "6")]
         Ping(super::Ping),
+        /// Stop request `id` at its solver's next iteration if it is the
+        /// one running (its caller has gone); no response of its own: the
+        /// request answers as a deadline cut. Read while a request runs.
+        #[prost(message, tag = "7")]
+        Cancel(super::Cancel),
     }
+}
+
+#[derive(Clone, PartialEq, prost::Message)]
+pub struct Cancel {
+    /// The id of the request to stop.
+    #[prost(uint64, tag = "1")]
+    pub id: u64,
 }
 
 #[derive(Clone, PartialEq, prost::Message)]
@@ -212,6 +224,29 @@ pub struct StepResult {
     /// The pose goal got a new route after a stall.
     #[prost(bool, tag = "17")]
     pub rerouted: bool,
+    /// The commands the session's fallback gives for its next steps if
+    /// they are not answered in time, oldest first, as `[v, ω]` pairs: the
+    /// rest of the plan the worker would fall back on (empty: a stop).
+    /// The front answers from these when a step's budget ends before the
+    /// worker has ([`super::session`]).
+    #[prost(double, repeated, tag = "18")]
+    pub ahead: Vec<f64>,
+    /// CPU time the worker's thread spent on the request, ns: unlike the
+    /// wall time, it does not grow when the machine's other work takes the
+    /// core (the start-up calibration prices steps by it).
+    #[prost(uint64, tag = "19")]
+    pub cpu_time_ns: u64,
+}
+
+/// The calling thread's CPU time (`CLOCK_THREAD_CPUTIME_ID`), ns.
+pub fn thread_cpu_ns() -> u64 {
+    let mut ts = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: `ts` is a valid out-pointer; the clock exists on Linux.
+    unsafe { libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut ts) };
+    ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
 }
 
 #[derive(Clone, Copy, PartialEq, Eq, Debug, prost::Enumeration)]

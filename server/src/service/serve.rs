@@ -402,7 +402,11 @@ async fn start_grpc(
         .map_err(|e| runtime_error("building reflection", &e))?;
 
     let freepush = grpc_service(shared.clone(), max_message_bytes);
-    let mut builder = tonic::transport::Server::builder();
+    // Small stream windows keep a flooding stream's unread frames within
+    // h2's per-connection budget (see `session::STREAM_WINDOW_BYTES`).
+    let mut builder = tonic::transport::Server::builder()
+        .initial_stream_window_size(super::session::STREAM_WINDOW_BYTES)
+        .initial_connection_window_size(super::session::CONNECTION_WINDOW_BYTES);
     let router = builder.add_service(health_service);
     let router = match &security.tokens {
         None => router
