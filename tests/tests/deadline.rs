@@ -112,12 +112,11 @@ async fn a_stopped_worker_costs_its_sessions_fallbacks_on_time_and_the_others_no
     let server = Server::start(&["--workers", "2"]);
     let client = server.client().await;
     let t0 = Instant::now();
-    let robots: Vec<_> = (0..ROBOTS)
-        .map(|k| {
-            let grpc = client.raw();
-            tokio::spawn(robot(grpc, format!("robot {k}"), t0))
-        })
-        .collect();
+    let mut robots = Vec::new();
+    for k in 0..ROBOTS {
+        let grpc = server.grpc().await;
+        robots.push(tokio::spawn(robot(grpc, format!("robot {k}"), t0)));
+    }
     tokio::time::sleep(STALL_AT).await;
     let stats = client.stats().await.unwrap();
     let worker_of: std::collections::HashMap<String, u32> = stats

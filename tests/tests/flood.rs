@@ -144,7 +144,7 @@ async fn robot(mut grpc: FreePushClient<Channel>, seconds: f64) -> Vec<(u64, f64
 async fn four_flooding_streams_cost_only_themselves() {
     let server = Server::start(&["--workers", "5"]);
     // One channel: every stream below shares one HTTP/2 connection.
-    let grpc = server.client().await.raw();
+    let grpc = server.grpc().await;
     let good = tokio::spawn(robot(grpc.clone(), 12.0));
     tokio::time::sleep(Duration::from_millis(500)).await;
     let floods: Vec<_> = (0..FLOODERS)
