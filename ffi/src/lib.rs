@@ -115,10 +115,11 @@
 //! at the next iteration; `solve` then returns [`Error::CallbackPanicked`] and the solver can be
 //! used again.
 
+pub mod kkt;
 mod options;
 mod solver;
 
-pub use options::{HessianMode, MuStrategy, OptionValue, Options};
+pub use options::{HessianMode, LinearSolver, MuStrategy, OptionValue, Options};
 pub use solver::Solver;
 
 use std::time::Duration;

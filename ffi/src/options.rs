@@ -24,6 +24,18 @@ pub enum MuStrategy {
     Adaptive,
 }
 
+/// Which sparse symmetric indefinite solver factors Ipopt's KKT systems.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum LinearSolver {
+    /// MUMPS, as Debian's Ipopt is built (`linear_solver mumps`).
+    #[default]
+    Mumps,
+    /// Our band-following frontal LDLᵀ ([`crate::kkt`]), registered as Ipopt's MA27
+    /// (`linear_solver ma27`, `linear_system_scaling none`: Ipopt would otherwise load HSL's
+    /// MC19 for MA27, which Debian does not ship).
+    Structured,
+}
+
 /// A raw Ipopt option value for [`Options::extra`]. The variant must match the option's type in
 /// Ipopt: e.g. `max_iter` is an `Int`, `tol` a `Num`, `linear_solver` a `Str`.
 #[derive(Clone, Debug, PartialEq)]
@@ -64,6 +76,8 @@ pub struct Options {
     pub hessian: HessianMode,
     /// Default [`MuStrategy::Monotone`].
     pub mu_strategy: MuStrategy,
+    /// Default [`LinearSolver::Mumps`].
+    pub linear_solver: LinearSolver,
     /// Initial barrier parameter for [`Start::Cold`](crate::Start::Cold) and
     /// [`Start::Primal`](crate::Start::Primal) solves. Default `0.1` (Ipopt's default). Must be > 0.
     pub mu_init: f64,
@@ -98,6 +112,7 @@ impl Default for Options {
             print_level: 0,
             hessian: HessianMode::Exact,
             mu_strategy: MuStrategy::Monotone,
+            linear_solver: LinearSolver::Mumps,
             mu_init: 0.1,
             warm_start_mu_init: 1e-6,
             warm_start_bound_push: 1e-6,
@@ -190,6 +205,13 @@ impl Options {
                 }),
             ),
         ];
+        match self.linear_solver {
+            LinearSolver::Mumps => list.push(("linear_solver".to_owned(), s("mumps"))),
+            LinearSolver::Structured => {
+                list.push(("linear_solver".to_owned(), s("ma27")));
+                list.push(("linear_system_scaling".to_owned(), s("none")));
+            }
+        }
         for name in [
             "warm_start_bound_push",
             "warm_start_bound_frac",

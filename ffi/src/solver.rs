@@ -224,6 +224,10 @@ impl<P: Problem> Solver<P> {
         };
 
         let _lock = ipopt_lock();
+        if options.linear_solver == crate::LinearSolver::Structured {
+            // Before any solve that could read Ipopt's MA27 pointers, under the lock.
+            crate::kkt::register();
+        }
         let mut raw: sys::CNLP_ProblemPtr = ptr::null_mut();
         // SAFETY: all callbacks are valid `extern "C"` functions for this `P`.
         let status = unsafe {
