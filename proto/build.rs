@@ -21,6 +21,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     for (field, with) in [
         ("ObjectParams.friction_model", "friction_model"),
         ("MpcSettings.hessian", "hessian"),
+        ("MpcSettings.linear_solver", "linear_solver"),
         ("MpcSettings.mode", "mpc_mode"),
     ] {
         builder = builder.field_attribute(

@@ -29,7 +29,7 @@ use freepush_config::{Config, ParamError, ProtoDefaults};
 use freepush_proto::v1 as pb;
 
 pub use freepush_config::parse_partial;
-pub use pb::{FrictionModel, Hessian, MpcMode};
+pub use pb::{FrictionModel, Hessian, LinearSolver, MpcMode};
 
 /// The complete, checked configuration that `config` means with every
 /// unset field at its default (the server's `--default-deadline-ms` aside).
@@ -176,6 +176,12 @@ impl MpcBuilder {
     /// Hessian strategy
     pub fn hessian(mut self, hessian: Hessian) -> Self {
         self.0.hessian = hessian as i32;
+        self
+    }
+
+    /// Linear solver of Ipopt's KKT systems (MUMPS or freepush's own)
+    pub fn linear_solver(mut self, linear_solver: LinearSolver) -> Self {
+        self.0.linear_solver = linear_solver as i32;
         self
     }
 
@@ -370,6 +376,7 @@ mod tests {
                     .hessian(Hessian::Exact)
                     .deadline_ms(5000.0)
                     .mode(MpcMode::Stable)
+                    .linear_solver(LinearSolver::Structured)
                     .stable_contact_mu(0.3)
             })
             .build();
@@ -395,6 +402,10 @@ mod tests {
         );
         assert_eq!(e.mpc.dt, freepush_config::MpcSettings::default().dt);
         assert_eq!(e.mpc.mode, freepush_config::MpcMode::Stable);
+        assert_eq!(
+            e.mpc.linear_solver,
+            freepush_config::LinearSolver::Structured
+        );
         assert_eq!(e.mpc.stable_contact_mu, 0.3);
     }
 

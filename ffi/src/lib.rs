@@ -119,7 +119,9 @@ pub mod kkt;
 mod options;
 mod solver;
 
-pub use options::{HessianMode, LinearSolver, MuStrategy, OptionValue, Options};
+pub use options::{
+    HessianMode, LinearSolver, MuStrategy, OptionValue, Options, STRUCTURED_PIVOT_TOLERANCE,
+};
 pub use solver::Solver;
 
 use std::time::Duration;

@@ -122,6 +122,10 @@ impl Default for Options {
     }
 }
 
+/// Initial pivot tolerance of [`LinearSolver::Structured`] (Ipopt's `ma27_pivtol`; override
+/// it through [`Options::extra`]).
+pub const STRUCTURED_PIVOT_TOLERANCE: f64 = 1e-2;
+
 /// Options the solver sets itself before each solve, depending on the [`Start`](crate::Start).
 pub(crate) const RESERVED: [&str; 2] = ["warm_start_init_point", "mu_init"];
 
@@ -210,6 +214,13 @@ impl Options {
             LinearSolver::Structured => {
                 list.push(("linear_solver".to_owned(), s("ma27")));
                 list.push(("linear_system_scaling".to_owned(), s("none")));
+                // Ipopt's MA27 default of 1e-8 lets the frontal order keep pivots that grow
+                // the factor: on the OCP's KKT matrices (condition ~1e4) the relative
+                // residual was up to 5e-8 with 1e-8, 1e-14 with 1e-4 and 1e-17 with 1e-2,
+                // for a front of 29, 31 and 32 (docs/decisions/kkt-solver.md). Ipopt raises
+                // it from here towards the maximum when it wants a more accurate factor.
+                list.push(("ma27_pivtol".to_owned(), Num(STRUCTURED_PIVOT_TOLERANCE)));
+                list.push(("ma27_pivtolmax".to_owned(), Num(0.5)));
             }
         }
         for name in [

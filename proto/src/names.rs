@@ -60,6 +60,7 @@ macro_rules! short_name {
 short_name!(Hessian, "HESSIAN_", [Exact, LimitedMemory]);
 short_name!(FrictionModel, "FRICTION_MODEL_", [Tanh, Isotropic]);
 short_name!(MpcMode, "MPC_MODE_", [Free, Stable]);
+short_name!(LinearSolver, "LINEAR_SOLVER_", [Mumps, Structured]);
 short_name!(
     SolveStatus,
     "SOLVE_STATUS_",
@@ -126,6 +127,7 @@ macro_rules! serde_module {
 serde_module!(serde_hessian, Hessian);
 serde_module!(serde_friction_model, FrictionModel);
 serde_module!(serde_mpc_mode, MpcMode);
+serde_module!(serde_linear_solver, LinearSolver);
 
 #[cfg(test)]
 mod tests {

@@ -344,6 +344,7 @@ pub struct BenchReport {
     pub seeded_templates: Vec<Seeding>,
     pub horizon: usize,
     pub hessian: crate::HessianStrategy,
+    pub linear_solver: crate::config::LinearSolver,
     /// The first seed of the realistic rows' draws ([`Row::seed`]).
     pub seed: u64,
     /// Per plant, rows and mode: the figures of its pose goals within
@@ -751,6 +752,7 @@ pub fn bench(
         scenarios: reports,
         horizon: config.mpc.horizon,
         hessian: config.mpc.hessian,
+        linear_solver: config.mpc.linear_solver,
         seed: rows.first().map_or(0, |r| r.seed),
         summaries: row_summaries,
     };
@@ -758,8 +760,8 @@ pub fn bench(
         return print_json(&report);
     }
     println!(
-        "horizon {}, hessian {:?}; warm-started solve times in ms",
-        report.horizon, report.hessian
+        "horizon {}, hessian {:?}, linear solver {:?}; warm-started solve times in ms",
+        report.horizon, report.hessian, report.linear_solver
     );
     println!(
         "{:28} {:>7} {:>9} {:>6} {:>7} {:>8} {:>7} {:>6} {:>6} {:>6} {:>6} {:>6} {:>6} {:>5} {:>5} {:>7} {:>7} {:>7} {:>7} {:>6} {:>6}",

@@ -51,7 +51,7 @@ use freepush_model::state::{ix, STATE_NAMES};
 use freepush_model::{Control, State, NU, NX};
 
 use crate::adapt::FrictionEstimator;
-use crate::config::{Config, HessianStrategy, MAX_DELAY_PERIODS};
+use crate::config::{Config, HessianStrategy, LinearSolver, MAX_DELAY_PERIODS};
 use crate::delay::DelayEstimator;
 use crate::ocp::{u_index, x_index, PushProblem, Reference, BLOCK};
 use crate::template::{Key, Templates};
@@ -381,6 +381,10 @@ fn ipopt_options(config: &Config) -> Options {
         hessian: match config.mpc.hessian {
             HessianStrategy::Exact => HessianMode::Exact,
             HessianStrategy::LimitedMemory => HessianMode::LimitedMemory,
+        },
+        linear_solver: match config.mpc.linear_solver {
+            LinearSolver::Mumps => freepush_ipopt::LinearSolver::Mumps,
+            LinearSolver::Structured => freepush_ipopt::LinearSolver::Structured,
         },
         // MUMPS redoes its analysis on every re-solve; on this small,
         // well-scaled KKT system, skipping the MC64 permutation/scaling and

@@ -8,7 +8,10 @@ use freepush_model::{Control, FrictionModel, Observation, ParamError, State, NU,
 use freepush_proto::v1 as pb;
 
 use crate::path::{BoxPath, PathFinish, DEFAULT_PATH_SPEED};
-use crate::{AdaptationSettings, Config, HessianStrategy, MpcMode, MpcSettings, SessionSettings};
+use crate::{
+    AdaptationSettings, Config, HessianStrategy, LinearSolver, MpcMode, MpcSettings,
+    SessionSettings,
+};
 
 /// Largest magnitude accepted for poses, states, goals and controls. Far
 /// beyond anything physical (1000 km, 10⁶ m/s), it keeps the integrator and
@@ -241,6 +244,12 @@ pub fn config_from_proto(
             Ok(pb::Hessian::LimitedMemory) => HessianStrategy::LimitedMemory,
             Err(_) => return Err(unknown_enum("mpc.hessian", m.hessian)),
         };
+        mpc.linear_solver = match pb::LinearSolver::try_from(m.linear_solver) {
+            Ok(pb::LinearSolver::Unspecified) => LinearSolver::default(),
+            Ok(pb::LinearSolver::Mumps) => LinearSolver::Mumps,
+            Ok(pb::LinearSolver::Structured) => LinearSolver::Structured,
+            Err(_) => return Err(unknown_enum("mpc.linear_solver", m.linear_solver)),
+        };
         mpc.mode = match pb::MpcMode::try_from(m.mode) {
             Ok(pb::MpcMode::Unspecified) => MpcMode::default(),
             Ok(pb::MpcMode::Free) => MpcMode::Free,
@@ -346,6 +355,10 @@ pub fn config_to_proto(c: &Config) -> pb::Config {
             hessian: match m.hessian {
                 HessianStrategy::Exact => pb::Hessian::Exact,
                 HessianStrategy::LimitedMemory => pb::Hessian::LimitedMemory,
+            } as i32,
+            linear_solver: match m.linear_solver {
+                LinearSolver::Mumps => pb::LinearSolver::Mumps,
+                LinearSolver::Structured => pb::LinearSolver::Structured,
             } as i32,
             tol: Some(m.tol),
             path_weight: Some(m.path_weight),
@@ -872,6 +885,7 @@ mod tests {
                 cold_iterations: Some(7),
                 truncate_violation: Some(0.01),
                 hessian: pb::Hessian::Exact as i32,
+                linear_solver: pb::LinearSolver::Structured as i32,
                 tol: Some(1e-5),
                 path_weight: Some(2.5),
                 path_lag_fraction: Some(0.25),
@@ -956,6 +970,7 @@ mod tests {
             (2, 7, 0.01)
         );
         assert_eq!(m.hessian, HessianStrategy::Exact);
+        assert_eq!(m.linear_solver, LinearSolver::Structured);
         assert_eq!(m.path_weight, 2.5);
         assert_eq!(m.path_lag_fraction, 0.25);
         assert_eq!(
@@ -1017,6 +1032,33 @@ mod tests {
             };
             assert_eq!(err_field(&session(c)), format!("config.{field}"));
         }
+    }
+
+    #[test]
+    fn linear_solver_maps_both_ways_and_unspecified_is_the_default() {
+        for (raw, solver) in [
+            (pb::LinearSolver::Unspecified, LinearSolver::default()),
+            (pb::LinearSolver::Mumps, LinearSolver::Mumps),
+            (pb::LinearSolver::Structured, LinearSolver::Structured),
+        ] {
+            let c = mpc(pb::MpcSettings {
+                linear_solver: raw as i32,
+                ..Default::default()
+            });
+            let got = config_from_proto(Some(&c), &ProtoDefaults::default()).unwrap();
+            assert_eq!(got.mpc.linear_solver, solver);
+            let back = config_to_proto(&got).mpc.unwrap().linear_solver;
+            let canonical = match solver {
+                LinearSolver::Mumps => pb::LinearSolver::Mumps,
+                LinearSolver::Structured => pb::LinearSolver::Structured,
+            };
+            assert_eq!(back, canonical as i32);
+        }
+        let bad = mpc(pb::MpcSettings {
+            linear_solver: 7,
+            ..Default::default()
+        });
+        assert_eq!(err_field(&session(bad)), "config.mpc.linear_solver");
     }
 
     #[test]

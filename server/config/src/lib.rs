@@ -19,7 +19,7 @@ pub mod path;
 pub use adapt::AdaptationSettings;
 pub use convert::ProtoDefaults;
 pub use freepush_model::{FrictionModel, Model, ObjectParams, ParamError, RobotParams};
-pub use mpc::{HessianStrategy, MpcMode, MpcSettings, MAX_DELAY_PERIODS};
+pub use mpc::{HessianStrategy, LinearSolver, MpcMode, MpcSettings, MAX_DELAY_PERIODS};
 pub use path::{BoxPath, PathFinish, PathStatus, PathTracker};
 
 use freepush_proto::v1 as pb;

@@ -14,6 +14,19 @@ pub enum HessianStrategy {
     LimitedMemory,
 }
 
+/// Which linear solver factors Ipopt's KKT systems.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum LinearSolver {
+    /// MUMPS, as Debian's Ipopt is built.
+    #[default]
+    Mumps,
+    /// freepush's own band-following sparse LDLᵀ (`freepush_ipopt::kkt`),
+    /// handed to Ipopt as its MA27: the same steps at a fraction of MUMPS's
+    /// per-solve bookkeeping (docs/decisions/kkt-solver.md).
+    Structured,
+}
+
 /// What the OCP lets the contact do (MODEL.md section 7).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Default)]
 #[serde(rename_all = "snake_case")]
@@ -129,6 +142,9 @@ pub struct MpcSettings {
     /// Hessian strategy. Default `exact` (faster and more robust than the
     /// limited-memory approximation in BENCHMARKS.md).
     pub hessian: HessianStrategy,
+    /// Linear solver of Ipopt's KKT systems. Default `mumps`; `structured`
+    /// is ours (docs/decisions/kkt-solver.md). Both end at the same plans.
+    pub linear_solver: LinearSolver,
     /// Ipopt's convergence tolerance. Default 1e-4 (tighter costs
     /// iterations and buys nothing measurable in closed loop). Range
     /// [1e-15, 1].
@@ -257,6 +273,7 @@ impl Default for MpcSettings {
             cold_iterations: 6,
             truncate_violation: 0.05,
             hessian: HessianStrategy::default(),
+            linear_solver: LinearSolver::default(),
             tol: 1e-4,
             path_weight: 3.0,
             path_lag_fraction: 0.3,

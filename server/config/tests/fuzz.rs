@@ -173,7 +173,15 @@ fn mpc() -> impl Strategy<Value = pb::MpcSettings> {
             proptest::option::of(any::<bool>()),
             field(),
         ),
-        (count(), count(), field(), field(), field(), field()),
+        (
+            count(),
+            count(),
+            field(),
+            field(),
+            field(),
+            field(),
+            enum_number(),
+        ),
     )
         .prop_map(
             |(
@@ -203,6 +211,7 @@ fn mpc() -> impl Strategy<Value = pb::MpcSettings> {
                     contact_angle_weight,
                     route_cruise_speed,
                     route_approach_length,
+                    linear_solver,
                 ),
             )| pb::MpcSettings {
                 horizon,
@@ -221,6 +230,7 @@ fn mpc() -> impl Strategy<Value = pb::MpcSettings> {
                 cold_iterations,
                 truncate_violation,
                 hessian,
+                linear_solver,
                 tol,
                 path_weight,
                 path_lag_fraction,

@@ -23,7 +23,7 @@ The JSON configuration schema is the proto's own field names:
 "dt", "substeps", "q", "r",
 "stage_position_weight", "contact_angle_weight", "phi_max_deg", "d_margin",
 "min_push_force", "deadline_ms", "max_iter", "warm_iterations", "cold_iterations",
-"truncate_violation", "hessian", "tol", "path_weight",
+"truncate_violation", "hessian", "linear_solver", "tol", "path_weight",
 "path_lag_fraction", "route_speed", "route_radius", "route_weight",
 "route_finish_length", "route_finish_factor", "route_cruise_speed",
 "route_approach_length", "route_terminal_weight", "mode", "stable_contact_mu",
