@@ -142,10 +142,7 @@ fn check(what: &str, m: &SymmetricTriplets, d: &DMatrix<f64>, threshold: f64) ->
     let max = eig.amax();
     let min = eig.iter().fold(f64::INFINITY, |m, x| m.min(x.abs()));
     let negatives = eig.iter().filter(|&&x| x < 0.0).count();
-    let settings = kkt::PivotSettings {
-        threshold,
-        zero_pivot_tolerance: kkt::PivotSettings::DEFAULT_ZERO,
-    };
+    let settings = kkt::PivotSettings::with_threshold(threshold);
     let Some(f) = kkt::factorize(m, &settings).unwrap() else {
         assert!(
             min <= 1e-9 * max,

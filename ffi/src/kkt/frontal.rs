@@ -46,9 +46,25 @@ pub struct PivotSettings {
     /// entry of its row is zero (the matrix is singular); also the relative size below which a
     /// 2×2 determinant counts as cancelled. Our `CNTL(3)`; default [`PivotSettings::DEFAULT_ZERO`].
     pub zero_pivot_tolerance: f64,
+    /// 2×2 pivots are tried only while more than this many fully summed variables wait in
+    /// the front. A zero-diagonal row of the constraint block waits a few steps until its
+    /// neighbours are eliminated and then passes as a 1×1 pivot; trying it as a 2×2 pivot at
+    /// every step first cost more than waiting. Default [`PivotSettings::DEFAULT_WAITING`].
+    pub waiting_before_two_by_two: usize,
 }
 
 impl PivotSettings {
+    /// Measured on the OCP's KKT matrices (docs/decisions/kkt-solver.md).
+    pub const DEFAULT_WAITING: usize = 4;
+
+    /// This threshold with the other settings at their defaults.
+    pub fn with_threshold(threshold: f64) -> PivotSettings {
+        PivotSettings {
+            threshold,
+            zero_pivot_tolerance: Self::DEFAULT_ZERO,
+            waiting_before_two_by_two: Self::DEFAULT_WAITING,
+        }
+    }
     /// About 450 units in the last place: rounding left over where exact arithmetic cancels.
     pub const DEFAULT_ZERO: f64 = 1e-13;
 }
@@ -65,18 +81,29 @@ pub enum Outcome {
 /// Buffers of the factorisation, reused between calls (they only grow).
 #[derive(Debug)]
 pub struct Workspace {
-    /// Dense symmetric front, both triangles, column-major with leading dimension `cap`.
+    /// Dense symmetric front, both triangles, column-major with leading dimension `cap`,
+    /// indexed by slot. A free slot's row and column are zero, so a variable entering one
+    /// needs no clearing, and a pivot clears only its column's non-zeros.
     front: Vec<f64>,
     cap: usize,
-    /// Variables in the front, by front index, and the inverse map.
-    fvar: Vec<u32>,
+    /// Slots `0..used` have been handed out; those in `free` are empty again.
+    used: usize,
+    free: Vec<u32>,
+    /// Variable in each slot (NONE when free) and whether it is a candidate.
+    slot_var: Vec<u32>,
+    slot_candidate: Vec<bool>,
+    /// Slot of each variable (NONE when not in the front).
     loc: Vec<u32>,
+    /// Variables in the front.
+    live: usize,
     /// Fully summed variables not yet pivoted.
     candidates: Vec<u32>,
     /// Largest original entry of each row.
     row_max: Vec<f64>,
-    /// Non-zero rows of the current pivot column(s).
+    /// Slots of the non-zero rows of the current pivot column(s), and their values.
     rows: Vec<u32>,
+    vals: Vec<f64>,
+    vals2: Vec<f64>,
     /// The factor, in the layout of the module docs.
     pub ints: Vec<i32>,
     pub reals: Vec<f64>,
@@ -86,16 +113,39 @@ pub struct Workspace {
     pub max_front: usize,
 }
 
+/// What one pass over a front column found (off the diagonal).
+struct Scan {
+    /// Largest |entry| and its slot.
+    all: f64,
+    all_at: usize,
+    /// Largest |entry| over candidate rows and its slot.
+    summed: f64,
+    summed_at: Option<usize>,
+}
+
+/// A pivot taken by the threshold test: the negative eigenvalues it adds, and for a 2×2
+/// pivot the other variable.
+enum Pivoted {
+    One(usize),
+    Two(usize, u32),
+}
+
 impl Workspace {
     pub const fn new() -> Workspace {
         Workspace {
             front: Vec::new(),
             cap: 0,
-            fvar: Vec::new(),
+            used: 0,
+            free: Vec::new(),
+            slot_var: Vec::new(),
+            slot_candidate: Vec::new(),
             loc: Vec::new(),
+            live: 0,
             candidates: Vec::new(),
             row_max: Vec::new(),
             rows: Vec::new(),
+            vals: Vec::new(),
+            vals2: Vec::new(),
             ints: Vec::new(),
             reals: Vec::new(),
             table: Vec::new(),
@@ -108,12 +158,25 @@ impl Workspace {
     }
 
     fn reset(&mut self, n: usize, cap: usize) {
-        self.cap = cap.max(1);
-        self.front.clear();
-        self.front.resize(self.cap * self.cap, 0.0);
-        self.fvar.clear();
+        if cap > self.cap {
+            self.cap = cap;
+            self.front.clear();
+            self.front.resize(cap * cap, 0.0);
+        } else {
+            // A factorisation that stopped early (singular) leaves entries behind.
+            for j in 0..self.used {
+                self.front[j * self.cap..j * self.cap + self.used].fill(0.0);
+            }
+        }
+        self.used = 0;
+        self.free.clear();
+        self.slot_var.clear();
+        self.slot_var.resize(self.cap, NONE);
+        self.slot_candidate.clear();
+        self.slot_candidate.resize(self.cap, false);
         self.loc.clear();
         self.loc.resize(n, NONE);
+        self.live = 0;
         self.candidates.clear();
         self.row_max.clear();
         self.row_max.resize(n, 0.0);
@@ -126,174 +189,186 @@ impl Workspace {
 
     fn grow(&mut self) {
         let old = self.cap;
-        let cap = 2 * old;
+        let cap = 2 * old.max(1);
         let mut front = vec![0.0; cap * cap];
-        for j in 0..self.fvar.len() {
-            front[j * cap..j * cap + self.fvar.len()]
-                .copy_from_slice(&self.front[j * old..j * old + self.fvar.len()]);
+        for j in 0..self.used {
+            front[j * cap..j * cap + self.used]
+                .copy_from_slice(&self.front[j * old..j * old + self.used]);
         }
         self.front = front;
         self.cap = cap;
+        self.slot_var.resize(cap, NONE);
+        self.slot_candidate.resize(cap, false);
     }
 
-    /// Adds variable `v` to the front with an empty row and column.
+    /// Puts variable `v` into a free slot (whose row and column are zero).
     fn enter(&mut self, v: u32) {
-        if self.fvar.len() == self.cap {
-            self.grow();
-        }
-        let f = self.fvar.len();
-        let cap = self.cap;
-        for i in 0..=f {
-            self.front[i + f * cap] = 0.0;
-            self.front[f + i * cap] = 0.0;
-        }
-        self.fvar.push(v);
-        self.loc[v as usize] = f as u32;
-        self.max_front = self.max_front.max(f + 1);
+        let s = match self.free.pop() {
+            Some(s) => s as usize,
+            None => {
+                if self.used == self.cap {
+                    self.grow();
+                }
+                self.used += 1;
+                self.used - 1
+            }
+        };
+        self.slot_var[s] = v;
+        self.loc[v as usize] = s as u32;
+        self.live += 1;
+        self.max_front = self.max_front.max(self.live);
     }
 
-    /// Removes front index `p` by moving the last variable into its place.
-    fn remove(&mut self, p: usize) {
-        let q = self.fvar.len() - 1;
-        let v = self.fvar[p];
+    /// Frees slot `p`, whose row and column have been cleared.
+    fn release(&mut self, p: usize) {
+        let v = self.slot_var[p];
         self.loc[v as usize] = NONE;
-        if p != q {
-            let cap = self.cap;
-            let qq = self.front[q + q * cap];
-            for i in 0..q {
-                if i != p {
-                    self.front[i + p * cap] = self.front[i + q * cap];
-                    self.front[p + i * cap] = self.front[q + i * cap];
-                }
-            }
-            self.front[p + p * cap] = qq;
-            let u = self.fvar[q];
-            self.fvar[p] = u;
-            self.loc[u as usize] = p as u32;
-        }
-        self.fvar.pop();
+        self.slot_var[p] = NONE;
+        self.slot_candidate[p] = false;
+        self.free.push(p as u32);
+        self.live -= 1;
     }
 
-    /// Largest |entry| of front column `p` off the diagonal, and its row; also the largest
-    /// over fully summed rows (candidates) with its row.
-    fn column_max(&self, p: usize) -> (f64, usize, f64, Option<usize>) {
-        let col = &self.front[p * self.cap..p * self.cap + self.fvar.len()];
-        let (mut all, mut all_at, mut summed, mut summed_at) = (0.0f64, p, 0.0f64, None);
+    fn mark_candidate(&mut self, v: u32) {
+        self.candidates.push(v);
+        self.slot_candidate[self.loc[v as usize] as usize] = true;
+    }
+
+    /// One pass over column `p`: its non-zero rows off the diagonal into `rows` (values into
+    /// `vals`), and the largest entries.
+    fn scan(&mut self, p: usize) -> Scan {
+        let (cap, used) = (self.cap, self.used);
+        let col = &self.front[p * cap..p * cap + used];
+        self.rows.clear();
+        self.vals.clear();
+        let mut sc = Scan {
+            all: 0.0,
+            all_at: p,
+            summed: 0.0,
+            summed_at: None,
+        };
         for (i, &x) in col.iter().enumerate() {
-            if i == p {
-                continue;
-            }
-            let x = x.abs();
-            if x > all {
-                all = x;
-                all_at = i;
-            }
-        }
-        if all > 0.0 {
-            for &c in &self.candidates {
-                let i = self.loc[c as usize] as usize;
-                if i != p && col[i].abs() > summed {
-                    summed = col[i].abs();
-                    summed_at = Some(i);
+            if x != 0.0 && i != p {
+                self.rows.push(i as u32);
+                self.vals.push(x);
+                let a = x.abs();
+                if a > sc.all {
+                    sc.all = a;
+                    sc.all_at = i;
+                }
+                if a > sc.summed && self.slot_candidate[i] {
+                    sc.summed = a;
+                    sc.summed_at = Some(i);
                 }
             }
         }
-        (all, all_at, summed, summed_at)
+        sc
     }
 
-    /// Largest |entry| of column `p` over rows other than `p` and `q`.
-    fn column_max_except(&self, p: usize, q: usize) -> f64 {
-        let col = &self.front[p * self.cap..p * self.cap + self.fvar.len()];
-        col.iter()
-            .enumerate()
-            .filter(|&(i, _)| i != p && i != q)
-            .fold(0.0f64, |m, (_, x)| m.max(x.abs()))
+    /// One pass over columns `p` and `q`: the rows other than `p`, `q` where either is
+    /// non-zero into `rows` (values into `vals`, `vals2`), and each column's largest entry there.
+    fn scan2(&mut self, p: usize, q: usize) -> (f64, f64) {
+        let (cap, used) = (self.cap, self.used);
+        self.rows.clear();
+        self.vals.clear();
+        self.vals2.clear();
+        let (mut mp, mut mq) = (0.0f64, 0.0f64);
+        for i in 0..used {
+            let (x, y) = (self.front[i + p * cap], self.front[i + q * cap]);
+            if (x != 0.0 || y != 0.0) && i != p && i != q {
+                self.rows.push(i as u32);
+                self.vals.push(x);
+                self.vals2.push(y);
+                mp = mp.max(x.abs());
+                mq = mq.max(y.abs());
+            }
+        }
+        (mp, mq)
     }
 
-    fn push_record(&mut self, kind: i32, v: u32, w: Option<u32>, len: usize) {
+    fn push_record(&mut self, kind: i32, v: u32, w: Option<u32>) {
+        debug_assert!(v != NONE && w != Some(NONE), "pivot on a free slot");
         self.table.push(self.ints.len() as i32);
         self.ints.extend_from_slice(&[
             kind,
             v as i32,
             w.map_or(-1, |w| w as i32),
-            len as i32,
+            self.rows.len() as i32,
             self.reals.len() as i32,
         ]);
+        for &i in &self.rows {
+            debug_assert_ne!(self.slot_var[i as usize], NONE, "row slot {i} is free");
+            self.ints.push(self.slot_var[i as usize] as i32);
+        }
     }
 
-    /// Eliminates the 1×1 pivot at front index `p`.
+    /// Eliminates the 1×1 pivot in slot `p`; `rows`/`vals` hold its column (from [`scan`]).
     fn pivot1(&mut self, p: usize) {
         let cap = self.cap;
-        let f = self.fvar.len();
-        let d = self.at(p, p);
-        let dinv = 1.0 / d;
-        self.rows.clear();
-        for i in 0..f {
-            if i != p && self.front[i + p * cap] != 0.0 {
-                self.rows.push(i as u32);
-            }
-        }
-        self.push_record(1, self.fvar[p], None, self.rows.len());
-        for &i in &self.rows {
-            self.ints.push(self.fvar[i as usize] as i32);
-        }
+        let dinv = 1.0 / self.at(p, p);
+        self.push_record(1, self.slot_var[p], None);
         self.reals.push(dinv);
-        for &i in &self.rows {
-            self.reals.push(self.front[i as usize + p * cap] * dinv);
-        }
-        let (front, rows) = (&mut self.front, &self.rows);
-        for &j in rows {
-            let j = j as usize;
-            let lj = front[j + p * cap] * dinv;
-            for &i in rows {
-                let i = i as usize;
-                front[i + j * cap] -= front[i + p * cap] * lj;
+        self.reals.extend(self.vals.iter().map(|&x| x * dinv));
+        let (front, rows, vals) = (&mut self.front, &self.rows, &self.vals);
+        // Each product once, subtracted from both triangles: the front stays exactly
+        // symmetric, so a column's zeros are its row's (which clearing a pivot relies on).
+        for (t, (&j, &xj)) in rows.iter().zip(vals).enumerate() {
+            let (j, lj) = (j as usize, xj * dinv);
+            for (&i, &xi) in rows[..t].iter().zip(&vals[..t]) {
+                let u = xi * lj;
+                front[i as usize + j * cap] -= u;
+                front[j + i as usize * cap] -= u;
             }
+            front[j + j * cap] -= xj * lj;
         }
-        self.remove(p);
+
+        for &i in rows {
+            front[i as usize + p * cap] = 0.0;
+            front[p + i as usize * cap] = 0.0;
+        }
+        front[p + p * cap] = 0.0;
+        self.release(p);
     }
 
-    /// Eliminates the 2×2 pivot on front indices `p` and `q`.
+    /// Eliminates the 2×2 pivot on slots `p` and `q`; `rows`/`vals`/`vals2` hold their
+    /// columns (from [`scan2`]).
     fn pivot2(&mut self, p: usize, q: usize) {
         let cap = self.cap;
-        let f = self.fvar.len();
         let (a, b, c) = (self.at(p, p), self.at(q, p), self.at(q, q));
         let det = a * c - b * b;
         let (i11, i12, i22) = (c / det, -b / det, a / det);
-        self.rows.clear();
-        for i in 0..f {
-            if i != p
-                && i != q
-                && (self.front[i + p * cap] != 0.0 || self.front[i + q * cap] != 0.0)
-            {
-                self.rows.push(i as u32);
-            }
-        }
-        self.push_record(2, self.fvar[p], Some(self.fvar[q]), self.rows.len());
-        for &i in &self.rows {
-            self.ints.push(self.fvar[i as usize] as i32);
-        }
+        self.push_record(2, self.slot_var[p], Some(self.slot_var[q]));
         self.reals.extend_from_slice(&[i11, i12, i22]);
-        for &i in &self.rows {
-            let (xp, xq) = (
-                self.front[i as usize + p * cap],
-                self.front[i as usize + q * cap],
-            );
-            self.reals.push(xp * i11 + xq * i12);
-            self.reals.push(xp * i12 + xq * i22);
+        for (&x, &y) in self.vals.iter().zip(&self.vals2) {
+            self.reals.push(x * i11 + y * i12);
+            self.reals.push(x * i12 + y * i22);
         }
         let (front, rows) = (&mut self.front, &self.rows);
-        for &j in rows {
+        let (vals, vals2) = (&self.vals, &self.vals2);
+        for (t, &j) in rows.iter().enumerate() {
+            let (xj, yj) = (vals[t], vals2[t]);
+            let (lp, lq) = (xj * i11 + yj * i12, xj * i12 + yj * i22);
             let j = j as usize;
-            let (xp, xq) = (front[j + p * cap], front[j + q * cap]);
-            let (lp, lq) = (xp * i11 + xq * i12, xp * i12 + xq * i22);
-            for &i in rows {
-                let i = i as usize;
-                front[i + j * cap] -= front[i + p * cap] * lp + front[i + q * cap] * lq;
+            for (u, &i) in rows[..t].iter().enumerate() {
+                let d = vals[u] * lp + vals2[u] * lq;
+                front[i as usize + j * cap] -= d;
+                front[j + i as usize * cap] -= d;
+            }
+            front[j + j * cap] -= xj * lp + yj * lq;
+        }
+
+        for &i in rows {
+            let i = i as usize;
+            for s in [p, q] {
+                front[i + s * cap] = 0.0;
+                front[s + i * cap] = 0.0;
             }
         }
-        self.remove(p.max(q));
-        self.remove(p.min(q));
+        for (i, j) in [(p, p), (p, q), (q, p), (q, q)] {
+            front[i + j * cap] = 0.0;
+        }
+        self.release(p);
+        self.release(q);
     }
 
     /// Negative eigenvalues of the 2×2 block [[a, b], [b, c]].
@@ -308,34 +383,43 @@ impl Workspace {
         }
     }
 
-    /// Tries to pivot on fully summed variable `v` by the threshold test. Returns the
-    /// negative eigenvalues added, `None` for a delay, `Err` for a zero column.
-    fn try_threshold(&mut self, v: u32, s: &PivotSettings) -> Result<Option<usize>, ()> {
+    /// Tries to pivot on fully summed variable `v` by the threshold test: `None` for a delay,
+    /// `Err` for a zero column.
+    fn try_threshold(
+        &mut self,
+        v: u32,
+        s: &PivotSettings,
+        two_by_two: bool,
+    ) -> Result<Option<Pivoted>, ()> {
         let p = self.loc[v as usize] as usize;
         let d = self.at(p, p);
-        let (all, _, summed, summed_at) = self.column_max(p);
-        if d.abs().max(all) <= s.zero_pivot_tolerance * self.row_max[v as usize] {
+        if d == 0.0 && !two_by_two {
+            return Ok(None);
+        }
+        let sc = self.scan(p);
+        if d.abs().max(sc.all) <= s.zero_pivot_tolerance * self.row_max[v as usize] {
             return Err(());
         }
         let u = s.threshold.min(0.5);
-        if d != 0.0 && d.abs() >= u * all {
+        if d != 0.0 && d.abs() >= u * sc.all {
             self.pivot1(p);
-            return Ok(Some(usize::from(d < 0.0)));
+            return Ok(Some(Pivoted::One(usize::from(d < 0.0))));
         }
-        let Some(q) = summed_at else { return Ok(None) };
+        let Some(q) = sc.summed_at.filter(|_| two_by_two) else {
+            return Ok(None);
+        };
         let (b, c) = (self.at(q, p), self.at(q, q));
         let det = d * c - b * b;
-        if det.abs() <= s.zero_pivot_tolerance * (d * c).abs().max(b * b) || summed == 0.0 {
+        if det.abs() <= s.zero_pivot_tolerance * (d * c).abs().max(b * b) {
             return Ok(None);
         }
-        let (mp, mq) = (self.column_max_except(p, q), self.column_max_except(q, p));
+        let (mp, mq) = self.scan2(p, q);
         let bound = det.abs() / u.max(f64::MIN_POSITIVE);
         if c.abs() * mp + b.abs() * mq <= bound && b.abs() * mp + d.abs() * mq <= bound {
+            let w = self.slot_var[q];
             let neg = Self::negatives2(d, b, c);
-            let w = self.fvar[q];
-            self.candidates.retain(|&x| x != w);
             self.pivot2(p, q);
-            return Ok(Some(neg));
+            return Ok(Some(Pivoted::Two(neg, w)));
         }
         Ok(None)
     }
@@ -343,10 +427,13 @@ impl Workspace {
     /// Pivots on the front by Bunch–Kaufman, every variable being fully summed. Returns the
     /// negative eigenvalues added, or `Err` for a zero column.
     fn bunch_kaufman(&mut self, s: &PivotSettings) -> Result<usize, ()> {
-        let p = 0;
-        let v = self.fvar[p];
+        let p = (0..self.used)
+            .find(|&i| self.slot_var[i] != NONE)
+            .expect("a variable is left");
+        let v = self.slot_var[p];
         let a = self.at(p, p);
-        let (lambda, r, _, _) = self.column_max(p);
+        let sc = self.scan(p);
+        let (lambda, r) = (sc.all, sc.all_at);
         if a.abs().max(lambda) <= s.zero_pivot_tolerance * self.row_max[v as usize] {
             return Err(());
         }
@@ -354,9 +441,10 @@ impl Workspace {
             self.pivot1(p);
             return Ok(usize::from(a < 0.0));
         }
-        let sigma = self.column_max_except(r, r);
+        let sigma = self.scan(r).all;
         let arr = self.at(r, r);
         if a.abs() * sigma >= BK_ALPHA * lambda * lambda {
+            self.scan(p);
             self.pivot1(p);
             Ok(usize::from(a < 0.0))
         } else if arr.abs() >= BK_ALPHA * sigma {
@@ -364,6 +452,7 @@ impl Workspace {
             Ok(usize::from(arr < 0.0))
         } else {
             let neg = Self::negatives2(a, self.at(r, p), arr);
+            self.scan2(p, r);
             self.pivot2(p, r);
             Ok(neg)
         }
@@ -397,26 +486,36 @@ impl Workspace {
                     *m = m.max(ax);
                 }
             }
-            self.candidates.extend_from_slice(
-                &an.summed[an.summed_start[p] as usize..an.summed_start[p + 1] as usize],
-            );
+            for &w in &an.summed[an.summed_start[p] as usize..an.summed_start[p + 1] as usize] {
+                self.mark_candidate(w);
+            }
             // Pivot whatever passes; a pivot can make a delayed one pass, so repeat while any did.
             loop {
                 let mut progress = false;
+                let two_by_two = self.candidates.len() > s.waiting_before_two_by_two;
                 let mut c = 0;
                 while c < self.candidates.len() {
                     let v = self.candidates[c];
-                    match self.try_threshold(v, s) {
+                    match self.try_threshold(v, s, two_by_two) {
                         Err(()) => return Outcome::Singular { step },
-                        Ok(Some(neg)) => {
-                            negatives += neg;
-                            step += 1;
+                        Ok(None) => c += 1,
+                        Ok(Some(pivoted)) => {
                             progress = true;
-                            if let Some(at) = self.candidates.iter().position(|&x| x == v) {
-                                self.candidates.remove(at);
+                            self.candidates.swap_remove(c);
+                            match pivoted {
+                                Pivoted::One(neg) => {
+                                    negatives += neg;
+                                    step += 1;
+                                }
+                                Pivoted::Two(neg, w) => {
+                                    negatives += neg;
+                                    step += 2;
+                                    if let Some(at) = self.candidates.iter().position(|&x| x == w) {
+                                        self.candidates.swap_remove(at);
+                                    }
+                                }
                             }
                         }
-                        Ok(None) => c += 1,
                     }
                 }
                 if !progress || self.candidates.is_empty() {
@@ -426,7 +525,7 @@ impl Workspace {
         }
         // Everything has entered; what remains is fully summed.
         self.candidates.clear();
-        while !self.fvar.is_empty() {
+        while self.live > 0 {
             match self.bunch_kaufman(s) {
                 Err(()) => return Outcome::Singular { step },
                 Ok(neg) => {

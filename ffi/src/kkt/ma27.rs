@@ -223,6 +223,7 @@ unsafe extern "C" fn ma27bd(
         let settings = PivotSettings {
             threshold: cntl[0],
             zero_pivot_tolerance: cntl[2],
+            waiting_before_two_by_two: PivotSettings::DEFAULT_WAITING,
         };
         let mut guard = state();
         let st = &mut *guard;

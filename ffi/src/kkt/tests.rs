@@ -142,10 +142,7 @@ fn ocp_kkt(
 }
 
 fn ipopt_settings(threshold: f64) -> PivotSettings {
-    PivotSettings {
-        threshold,
-        zero_pivot_tolerance: PivotSettings::DEFAULT_ZERO,
-    }
+    PivotSettings::with_threshold(threshold)
 }
 
 #[test]
