@@ -89,9 +89,11 @@ pub struct Workspace {
     /// Slots `0..used` have been handed out; those in `free` are empty again.
     used: usize,
     free: Vec<u32>,
-    /// Variable in each slot (NONE when free) and whether it is a candidate.
+    /// Variable in each slot (NONE when free), whether it is a candidate, and whether its
+    /// column changed since it last failed the pivot test (only then is it tried again).
     slot_var: Vec<u32>,
     slot_candidate: Vec<bool>,
+    slot_changed: Vec<bool>,
     /// Slot of each variable (NONE when not in the front).
     loc: Vec<u32>,
     /// Variables in the front.
@@ -139,6 +141,7 @@ impl Workspace {
             free: Vec::new(),
             slot_var: Vec::new(),
             slot_candidate: Vec::new(),
+            slot_changed: Vec::new(),
             loc: Vec::new(),
             live: 0,
             candidates: Vec::new(),
@@ -174,6 +177,8 @@ impl Workspace {
         self.slot_var.resize(self.cap, NONE);
         self.slot_candidate.clear();
         self.slot_candidate.resize(self.cap, false);
+        self.slot_changed.clear();
+        self.slot_changed.resize(self.cap, true);
         self.loc.clear();
         self.loc.resize(n, NONE);
         self.live = 0;
@@ -199,6 +204,7 @@ impl Workspace {
         self.cap = cap;
         self.slot_var.resize(cap, NONE);
         self.slot_candidate.resize(cap, false);
+        self.slot_changed.resize(cap, true);
     }
 
     /// Puts variable `v` into a free slot (whose row and column are zero).
@@ -225,6 +231,7 @@ impl Workspace {
         self.loc[v as usize] = NONE;
         self.slot_var[p] = NONE;
         self.slot_candidate[p] = false;
+        self.slot_changed[p] = true;
         self.free.push(p as u32);
         self.live -= 1;
     }
@@ -325,6 +332,7 @@ impl Workspace {
         for &i in rows {
             front[i as usize + p * cap] = 0.0;
             front[p + i as usize * cap] = 0.0;
+            self.slot_changed[i as usize] = true;
         }
         front[p + p * cap] = 0.0;
         self.release(p);
@@ -359,6 +367,7 @@ impl Workspace {
 
         for &i in rows {
             let i = i as usize;
+            self.slot_changed[i] = true;
             for s in [p, q] {
                 front[i + s * cap] = 0.0;
                 front[s + i * cap] = 0.0;
@@ -393,9 +402,12 @@ impl Workspace {
     ) -> Result<Option<Pivoted>, ()> {
         let p = self.loc[v as usize] as usize;
         let d = self.at(p, p);
-        if d == 0.0 && !two_by_two {
+        if (d == 0.0 && !two_by_two) || !self.slot_changed[p] {
             return Ok(None);
         }
+        // Until a pivot touches this column again the same test fails the same way (a
+        // candidate that failed before 2×2 pivots were allowed waits for a touch too).
+        self.slot_changed[p] = false;
         let sc = self.scan(p);
         if d.abs().max(sc.all) <= s.zero_pivot_tolerance * self.row_max[v as usize] {
             return Err(());
