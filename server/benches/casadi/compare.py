@@ -725,6 +725,8 @@ def main() -> int:
     ap.add_argument("--lock", default="/tmp/freepush-cpu.lock", help="CPU lock file ('' for none)")
     ap.add_argument("--work", default=None, help="directory for the configuration and traces (default: a temp dir)")
     ap.add_argument("--out", default=None, help="JSON results file (default: WORK/results.json)")
+    ap.add_argument("--linear-solver", choices=["mumps", "structured"], default=None,
+                    help="our mpc.linear_solver (default: the configuration's); CasADi's Ipopt keeps MUMPS")
     ap.add_argument("--check-steps", type=int, default=4, help="steps per scenario for the plan checks (default 4)")
     ap.add_argument("--codegen", metavar="DIR", default=None,
                     help="evaluate CasADi's NLP functions from their C code, compiled with gcc -O1 into a shared "
@@ -738,6 +740,8 @@ def main() -> int:
     work.mkdir(parents=True, exist_ok=True)
     out_path = Path(args.out) if args.out else work / "results.json"
     config_path = work / "bench_config.json"
+    if args.linear_solver:
+        BENCH_CONFIG["mpc"]["linear_solver"] = args.linear_solver
     config_path.write_text(json.dumps(BENCH_CONFIG))
 
     cfg = effective_config(args.bin, BENCH_CONFIG)
