@@ -2,7 +2,7 @@
 //! (reverse Cuthill–McKee from a pseudo-peripheral vertex, which for the stage-ordered KKT
 //! matrix of an optimal control problem walks the horizon stage by stage), and the frontal
 //! plan for it: at which step each entry is assembled and each variable becomes fully summed.
-//! Computed once per pattern and cached ([`super::cache`]); the numbers never depend on values.
+//! Computed once per pattern and cached (see [`super`]); the numbers never depend on values.
 
 /// Why a pattern cannot be analysed.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

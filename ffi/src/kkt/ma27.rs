@@ -20,7 +20,7 @@
 use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::slice;
 
-use super::{frontal, state, PatternError, PivotSettings, Recorded, SymmetricTriplets};
+use super::{frontal, solve, state, PatternError, PivotSettings, Recorded, SymmetricTriplets};
 
 type Int = i32;
 
@@ -311,7 +311,7 @@ unsafe extern "C" fn ma27cd(
                 slice::from_raw_parts(iw, liw as usize),
             )
         };
-        frontal::solve(iw, a, rhs).is_ok()
+        solve::solve(iw, a, rhs).is_ok()
     }));
     if !matches!(result, Ok(true)) {
         rhs.fill(f64::NAN);

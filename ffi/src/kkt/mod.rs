@@ -8,16 +8,17 @@
 //! triplets from either triangle, duplicates summed; `INFO(15)` the number of negative
 //! eigenvalues; `CNTL(1)` the pivot tolerance; `INFO(1)` = −3/−4 to ask for more workspace,
 //! −5 for a singular matrix; the factor kept in Ipopt's own `A` and `IW` arrays between the
-//! factorisation and the solves), see [`ma27`].
+//! factorisation and the solves), see `ma27.rs`.
 //!
-//! Inside, a frontal LDLᵀ ([`frontal`]) on an order that follows the matrix's band
-//! ([`analysis`]). Ipopt asks for a new analysis at every `OptimizeTNLP` and
+//! Inside, a frontal LDLᵀ (`frontal.rs`) on an order that follows the matrix's band
+//! (`analysis.rs`). Ipopt asks for a new analysis at every `OptimizeTNLP` and
 //! `ReOptimizeTNLP`, though the pattern of a configuration never changes: analyses are cached
 //! here by pattern, so each pattern is analysed once per process.
 
 mod analysis;
 mod frontal;
 mod ma27;
+mod solve;
 
 pub use analysis::PatternError;
 pub use frontal::{Outcome, PivotSettings};
@@ -62,7 +63,7 @@ pub struct Factor {
 impl Factor {
     /// Overwrites `rhs` (length n) with the solution of `A x = rhs`.
     pub fn solve(&self, rhs: &mut [f64]) {
-        frontal::solve(&self.ints, &self.reals, rhs).expect("a factor of this size");
+        solve::solve(&self.ints, &self.reals, rhs).expect("a factor of this size");
     }
 }
 
