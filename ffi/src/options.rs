@@ -24,6 +24,18 @@ pub enum MuStrategy {
     Adaptive,
 }
 
+/// Which sparse symmetric indefinite solver factors Ipopt's KKT systems.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum LinearSolver {
+    /// MUMPS, as Debian's Ipopt is built (`linear_solver mumps`).
+    #[default]
+    Mumps,
+    /// Our band-following frontal LDLᵀ ([`crate::kkt`]), registered as Ipopt's MA27
+    /// (`linear_solver ma27`, `linear_system_scaling none`: Ipopt would otherwise load HSL's
+    /// MC19 for MA27, which Debian does not ship).
+    Structured,
+}
+
 /// A raw Ipopt option value for [`Options::extra`]. The variant must match the option's type in
 /// Ipopt: e.g. `max_iter` is an `Int`, `tol` a `Num`, `linear_solver` a `Str`.
 #[derive(Clone, Debug, PartialEq)]
@@ -64,6 +76,8 @@ pub struct Options {
     pub hessian: HessianMode,
     /// Default [`MuStrategy::Monotone`].
     pub mu_strategy: MuStrategy,
+    /// Default [`LinearSolver::Mumps`].
+    pub linear_solver: LinearSolver,
     /// Initial barrier parameter for [`Start::Cold`](crate::Start::Cold) and
     /// [`Start::Primal`](crate::Start::Primal) solves. Default `0.1` (Ipopt's default). Must be > 0.
     pub mu_init: f64,
@@ -98,6 +112,7 @@ impl Default for Options {
             print_level: 0,
             hessian: HessianMode::Exact,
             mu_strategy: MuStrategy::Monotone,
+            linear_solver: LinearSolver::Mumps,
             mu_init: 0.1,
             warm_start_mu_init: 1e-6,
             warm_start_bound_push: 1e-6,
@@ -106,6 +121,10 @@ impl Default for Options {
         }
     }
 }
+
+/// Initial pivot tolerance of [`LinearSolver::Structured`] (Ipopt's `ma27_pivtol`; override
+/// it through [`Options::extra`]).
+pub const STRUCTURED_PIVOT_TOLERANCE: f64 = 1e-2;
 
 /// Options the solver sets itself before each solve, depending on the [`Start`](crate::Start).
 pub(crate) const RESERVED: [&str; 2] = ["warm_start_init_point", "mu_init"];
@@ -190,6 +209,20 @@ impl Options {
                 }),
             ),
         ];
+        match self.linear_solver {
+            LinearSolver::Mumps => list.push(("linear_solver".to_owned(), s("mumps"))),
+            LinearSolver::Structured => {
+                list.push(("linear_solver".to_owned(), s("ma27")));
+                list.push(("linear_system_scaling".to_owned(), s("none")));
+                // Ipopt's MA27 default of 1e-8 lets the frontal order keep pivots that grow
+                // the factor: on the OCP's KKT matrices (condition ~1e4) the relative
+                // residual was up to 5e-8 with 1e-8, 1e-14 with 1e-4 and 1e-17 with 1e-2,
+                // for a front of 29, 31 and 32 (docs/decisions/kkt-solver.md). Ipopt raises
+                // it from here towards the maximum when it wants a more accurate factor.
+                list.push(("ma27_pivtol".to_owned(), Num(STRUCTURED_PIVOT_TOLERANCE)));
+                list.push(("ma27_pivtolmax".to_owned(), Num(0.5)));
+            }
+        }
         for name in [
             "warm_start_bound_push",
             "warm_start_bound_frac",
