@@ -629,8 +629,8 @@ mod tests {
 
     #[test]
     fn a_long_push_is_fitted_on_most_of_its_steps() {
-        // What a fit costs is a benchmark figure (BENCHMARKS.md section 4,
-        // "Online friction adaptation"), not a test's: this checks that a
+        // What a fit costs is a benchmark figure (docs/decisions/friction-adaptation.md),
+        // not a test's: this checks that a
         // long noisy push keeps the estimator fitting, step after step.
         let nominal = model(0.4);
         let states = observed_push(&model(0.5), 300, (0.002, 0.5f64.to_radians()), 3);

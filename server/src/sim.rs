@@ -119,8 +119,7 @@ impl Scenario {
     /// --scenario left45_1.75m`): 1.75 m and 2.25 m, straight ahead and at
     /// ±30°, ±45° and ±60°. The box's lateral swing stands elsewhere when it
     /// comes to them than at 1.5 m and 2.0 m, so a setting chosen on the
-    /// reference goals alone can pass them by luck (BENCHMARKS.md section
-    /// 4, "A stage cost on the contact angle").
+    /// reference goals alone can pass them by luck (docs/decisions/contact-angle-weight.md).
     pub fn between(model: &Model) -> Vec<Scenario> {
         let mut all = Vec::new();
         for distance in [1.75, 2.25] {

@@ -144,8 +144,7 @@ fn pushes_reach_their_goals_when_the_plant_differs_from_the_model() {
 
 /// A pose goal followed along a route (`mpc.route_speed`) arrives on the
 /// physics plant, and sooner than under the terminal cost alone, whose plan
-/// always arrives at the end of its receding horizon (BENCHMARKS.md
-/// section 4).
+/// always arrives at the end of its receding horizon (docs/decisions/routes.md).
 #[test]
 fn routes_deliver_sooner_than_the_terminal_cost_on_the_physics_plant() {
     let time_to_goal = |route_speed: f64, name: &str| {
@@ -183,8 +182,7 @@ fn routes_deliver_sooner_than_the_terminal_cost_on_the_physics_plant() {
 /// to the goal (`rerouted` in the step). At `route_speed` 0.25 the box of
 /// `left30_1.5m` passes 6 cm beside its goal on the nominal physics plant
 /// and, before the new route existed, stayed there while the robot turned
-/// on the spot (BENCHMARKS.md section 4, "A new route after the box ran
-/// on").
+/// on the spot (docs/decisions/routes.md).
 #[test]
 fn a_box_that_ran_past_its_goal_is_brought_back_along_a_new_route() {
     let mut config = config();

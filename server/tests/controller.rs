@@ -34,7 +34,7 @@ fn warm_start_needs_fewer_iterations_than_the_cold_start() {
         warm.iterations,
         cold.iterations
     );
-    // The command is the plan's first velocities (MODEL.md section 5).
+    // The command is the plan's first velocities (docs/model.md section 5).
     let x1 = warm.plan.states[1];
     assert_eq!((warm.command.v, warm.command.omega), (x1[3], x1[4]));
     let u0 = warm.plan.controls[0];

@@ -215,7 +215,7 @@ class PushModel:
             a * cos_th - vw * sin_th + xi * src[0] - pw2 * rc[0] + two_pd_dd * cos_psi,
             a * sin_th + vw * cos_th + xi * src[1] - pw2 * rc[1] + two_pd_dd * sin_psi,
         ]
-        # Ground friction wrench (MODEL.md section 3).
+        # Ground friction wrench (docs/model.md section 3).
         hw, hl = self.depth / 2.0, self.width / 2.0
         wrench = [0, 0, 0]
         for sx, sy in ((1.0, 1.0), (1.0, -1.0), (-1.0, 1.0), (-1.0, -1.0)):

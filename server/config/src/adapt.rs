@@ -14,8 +14,7 @@ pub struct AdaptationSettings {
     /// physics plant with ±20 % mismatch every goal was reached either
     /// way and the boxes arrived slightly later with it (median time ratio
     /// 3.02 → 3.08 realistic), the estimate running to the lower clamp; on
-    /// the model plant it changed nothing (BENCHMARKS.md section 4,
-    /// "Online friction adaptation").
+    /// the model plant it changed nothing (docs/decisions/friction-adaptation.md).
     pub enabled: bool,
     /// Informative control periods kept in the sliding window. Default 100
     /// (10 s at δt = 0.1): pushing shows μ only in the box's transients, and

@@ -1,4 +1,4 @@
-//! Settings of the optimal control problem (MODEL.md section 5) and its solve.
+//! Settings of the optimal control problem (docs/model.md section 5) and its solve.
 
 use freepush_model::params::{check_positive, check_range, ParamError};
 use serde::Serialize;
@@ -27,7 +27,7 @@ pub enum LinearSolver {
     Structured,
 }
 
-/// What the OCP lets the contact do (MODEL.md section 7).
+/// What the OCP lets the contact do (docs/model.md section 7).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Default)]
 #[serde(rename_all = "snake_case")]
 pub enum MpcMode {
@@ -55,7 +55,8 @@ pub const MAX_ITER: u32 = 10_000;
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct MpcSettings {
     /// Number of intervals N. Default 50 (the paper uses 30, which stalls
-    /// short of goals off the pushing axis; see BENCHMARKS.md). Range [2, 200].
+    /// short of goals off the pushing axis; docs/decisions/horizon.md). Range
+    /// [2, 200].
     pub horizon: usize,
     /// Sampling time δt, s. Default 0.1. Range [0.001, 1].
     pub dt: f64,
@@ -73,7 +74,7 @@ pub struct MpcSettings {
     /// squared distance to the goal at every interval (a stage cost; with
     /// routes, `route_terminal_weight` takes its place). Default 0, the
     /// paper's terminal cost alone, chosen on the physics plant
-    /// (BENCHMARKS.md section 4): there any
+    /// (docs/decisions/routes.md): there any
     /// stage weight (1e-4 to 1e-3 measured) makes plans that rush the box at
     /// the goal, let it drift sideways and stall a few centimetres short
     /// (0.001 reached 4 of 13 nominal goals, 0 reached 13 of 13). On the
@@ -88,7 +89,7 @@ pub struct MpcSettings {
     /// where that swing stands when the box comes to its goal decides
     /// whether it arrives within 0.03 m or passes beside it. Default 0.03,
     /// chosen on the physics plant over goals at 1.1–2.5 m and 0°–±60°
-    /// (BENCHMARKS.md section 4, "A stage cost on the contact angle"):
+    /// (docs/decisions/contact-angle-weight.md):
     /// within 0.03 m it reached 120 of 126 goals against 98 with 0, and
     /// within the session's default 0.05 m all 84 it was run on in both,
     /// with the median time ratio 2.58 → 2.27 (realistic rows). It costs
@@ -117,7 +118,7 @@ pub struct MpcSettings {
     /// iterating on to convergence: the next step goes on from that plan
     /// (a real-time iteration scheme). 0 runs every solve to convergence.
     /// Default 4, chosen on the physics plant with mismatch and noise
-    /// (BENCHMARKS.md section 6, "An iteration budget for warm steps"):
+    /// (docs/decisions/iteration-budgets.md):
     /// the same goals reached as with no budget, at half the tail
     /// latency; 3 left one realistic box 4–6 cm beside its goal. Range
     /// [0, 10000]; at or above `max_iter` it has no effect.
@@ -126,8 +127,8 @@ pub struct MpcSettings {
     /// a template, a moved goal, a restart of a parked plan): it stops at
     /// the first iterate from this one on within `truncate_violation`, and
     /// the warm steps after it go on from its plan. 0 runs such solves to
-    /// convergence. Default 6, chosen on the physics plant (BENCHMARKS.md
-    /// section 6, "An iteration budget for warm steps"): the first step in
+    /// convergence. Default 6, chosen on the physics plant
+    /// (docs/decisions/iteration-budgets.md): the first step in
     /// about half the time (18 against 34 ms), the same goals reached; 4
     /// lost two realistic goals. Range [0, 10000]; at or above `max_iter`
     /// it has no effect.
@@ -140,7 +141,7 @@ pub struct MpcSettings {
     /// Default 0.05. Range [0, 10].
     pub truncate_violation: f64,
     /// Hessian strategy. Default `exact` (faster and more robust than the
-    /// limited-memory approximation in BENCHMARKS.md).
+    /// limited-memory approximation; docs/decisions/mumps-and-ipopt-options.md).
     pub hessian: HessianStrategy,
     /// Linear solver of Ipopt's KKT systems. Default `mumps`; `structured`
     /// is ours (docs/decisions/kkt-solver.md). Both end at the same plans.
@@ -153,7 +154,7 @@ pub struct MpcSettings {
     /// path to its reference at every interval (the reference advances
     /// along the path at the path's speed from the box's progress).
     /// Default 3, chosen with `path_lag_fraction` on the physics plant
-    /// (BENCHMARKS.md, "Paths and stable pushing"). Range [0, 10⁶].
+    /// (docs/decisions/paths.md). Range [0, 10⁶].
     pub path_weight: f64,
     /// Path goals and routes: weight of the error *along* the path (lag behind
     /// or lead on the reference) as a fraction of `path_weight`, the
@@ -171,8 +172,8 @@ pub struct MpcSettings {
     /// first if it is beside or behind the box, and by a tighter turn if it
     /// is ahead; a box that comes to the end of its route beside the goal,
     /// or swings wide of a tighter turn, is finished by the terminal cost.
-    /// Default 0.2, chosen on the physics plant (BENCHMARKS.md section 4,
-    /// "Routes for pose goals": median time ratio 2.5 against 5.2, every
+    /// Default 0.2, chosen on the physics plant (docs/decisions/routes.md:
+    /// median time ratio 2.5 against 5.2, every
     /// goal reached). Range [0, robot.v_max].
     pub route_speed: f64,
     /// Pose goals with a route: radius of the route's turn towards the
@@ -186,15 +187,15 @@ pub struct MpcSettings {
     /// weights are `route_finish_factor` times as large, so the box closes
     /// its last centimetres of lateral offset before it passes the goal
     /// instead of passing beside it. 0 turns the finish off. Default 0.25:
-    /// on the physics plant it made 0.03 m reachable (BENCHMARKS.md section
-    /// 4, "A finish for routes"). Range [0, 100].
+    /// on the physics plant it made 0.03 m reachable
+    /// (docs/decisions/route-finish.md). Range [0, 100].
     pub route_finish_length: f64,
     /// Pose goals with a route: how much heavier the route's weights are
     /// over its finish (`route_finish_length`). Default 8: with the delay
     /// estimated from a delivery's first five periods it gave the fewest
     /// goals passed beside at 0.03 m over seven seed sets of the physics
-    /// plant's realistic rows (BENCHMARKS.md section 4, "The delay from
-    /// the first half second"). Range [1, 1000].
+    /// plant's realistic rows (docs/decisions/route-finish.md). Range [1,
+    /// 1000].
     pub route_finish_factor: f64,
     /// Pose goals with a route: box speed along the route's straight parts,
     /// m/s, up to `route_approach_length` before its end; the turns and
@@ -205,8 +206,8 @@ pub struct MpcSettings {
     /// seven seed sets of the physics plant's realistic rows every goal
     /// still arrived within 0.03 m, with median time ratios 2.18–2.40
     /// against 2.46–2.61 and one new route against four or five; warm
-    /// steps cost about 1 ms more (BENCHMARKS.md section 4, "Faster on the
-    /// straight"). Range [0.001, robot.v_max].
+    /// steps cost about 1 ms more (docs/decisions/routes.md). Range [0.001,
+    /// robot.v_max].
     pub route_cruise_speed: Option<f64>,
     /// Pose goals with a route: over its last this many metres the box is
     /// brought in at `route_speed` instead of `route_cruise_speed`, so its
@@ -225,8 +226,7 @@ pub struct MpcSettings {
     /// tight turn swings wide there, arrives in 9.9 s instead of 13.2 (at
     /// 0.05 m; 10.3 instead of 15.2 at 0.03 m), and on the physics plant
     /// over seven seed sets only goals that had already taken a new route
-    /// moved, by at most 0.2 s (BENCHMARKS.md section 4, "The model plant
-    /// against the filing"); 0.01 passed that goal beside at 0.03 m.
+    /// moved, by at most 0.2 s (docs/decisions/route-finish.md); 0.01 passed that goal beside at 0.03 m.
     /// Range [0, 10⁶].
     pub route_terminal_weight: f64,
     /// Free pushing (default) or the stable-pushing baseline, which holds
@@ -245,7 +245,7 @@ pub struct MpcSettings {
     /// observations report against the commands sent, and plan with the
     /// estimate (server `delay` module). Default true: on the physics plant
     /// it found the realistic rows' one period and the nominal rows' none
-    /// (BENCHMARKS.md section 4, "Actuation delay").
+    /// (docs/decisions/delay-estimate.md).
     pub estimate_delay: bool,
     /// Stable mode only: the robot-box contact friction μ_c that bounds
     /// the path curvature of a sticking push, `κ ∈ [-μ_c / (s + μ_c d),

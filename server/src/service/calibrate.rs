@@ -17,8 +17,7 @@
 //! on a fixed guess ([`super::capacity::DEFAULT_INTERVAL_COST_MS`]), chosen
 //! for a machine loaded by other work. On a quiet machine that guess
 //! admitted 4 of 40 robots arriving at once, where 26 arriving over 20 s
-//! were carried with 0.3 % of their replies late (BENCHMARKS.md section
-//! 6). The calibration measures this machine as it is when the server
+//! were carried with 0.3 % of their replies late (docs/decisions/process-workers.md). The calibration measures this machine as it is when the server
 //! starts.
 
 use std::sync::Arc;

@@ -36,7 +36,7 @@ pub const WARM_AFTER_STEPS: u64 = 3;
 /// (40 robots arriving at once on the shared 2-core development machine)
 /// the measured mean was 0.39-0.40 ms per interval, and a lower prior
 /// admitted 5 robots per worker that then kept both workers 97-98 % busy
-/// with 96-98 % of their replies late (BENCHMARKS.md, issue 9).
+/// with 96-98 % of their replies late (docs/decisions/process-workers.md).
 pub const DEFAULT_INTERVAL_COST_MS: f64 = 0.5;
 
 /// A new session's prior is this many times the measured mean warm step

@@ -12,7 +12,7 @@
 //! the worker time between their steps (robots at their control rate) go
 //! first, in arrival order (ordering them by deadline instead showed no
 //! gain under `freepush load`, where every robot has the same budget and
-//! so deadline order is receipt order; BENCHMARKS.md, issue 9); then
+//! so deadline order is receipt order; docs/decisions/admission.md); then
 //! sessions' `Open`s and Plans; last the steps of sessions that keep the
 //! worker busy (a client flooding its stream). Requests whose caller has gone (a cancelled stream, a dropped
 //! Plan) are dropped before they are sent. On a worker shared by sessions,
