@@ -190,7 +190,7 @@ impl PushProblem {
     }
 
     /// The tracking problem (path goals): references all at the start
-    /// with zero weight until set ([`PushProblem::references_mut`]).
+    /// with zero weight until set ([`PushProblem::set_references`]).
     pub fn tracking(config: &Config) -> Self {
         Self::build(config, true)
     }
@@ -344,11 +344,22 @@ impl PushProblem {
         self.tracking
     }
 
-    /// Tracking problems: the reference position and weight of each state
-    /// `xᵏ`, k = 1..=N (index k-1), to be set before each solve.
-    pub fn references_mut(&mut self) -> &mut [Reference] {
-        debug_assert!(self.tracking);
-        &mut self.refs
+    /// Tracking problems: sets the reference position and weights of each
+    /// state `xᵏ`, k = 1..=N (index k-1), before a solve (an input of the
+    /// problem, as `x⁰` and the goal are).
+    ///
+    /// # Panics
+    /// If this is not a tracking problem or `refs` is not one per interval.
+    pub fn set_references(&mut self, refs: &[Reference]) {
+        assert!(self.tracking, "only a tracking problem has references");
+        assert_eq!(refs.len(), self.horizon, "one reference per interval");
+        self.refs.copy_from_slice(refs);
+    }
+
+    /// The references of the next solve (all at the start with zero weight
+    /// until set; unused by a pose-goal problem).
+    pub fn references(&self) -> &[Reference] {
+        &self.refs
     }
 
     /// Variable bounds (constant for a given configuration).
@@ -812,16 +823,19 @@ mod tests {
         p.set_initial_state([0.1, -0.2, 0.3, 0.15, 0.1, 0.2, 0.05, 0.1, -0.05]);
         p.set_goal([1.5, 0.7, 0.4]);
         if tracking {
-            for (i, r) in p.references_mut().iter_mut().enumerate() {
-                let k = (i + 1) as f64;
-                *r = Reference {
-                    point: [0.5 + 0.1 * k, -0.05 * k],
-                    heading: 0.4 * k,
-                    lateral_weight: [0.7, 1.3, 0.0, 2.0][i],
-                    lag_weight: 0.3 * k,
-                    contact_weight: 0.2 * k,
-                };
-            }
+            let refs: Vec<Reference> = (0..4)
+                .map(|i| {
+                    let k = (i + 1) as f64;
+                    Reference {
+                        point: [0.5 + 0.1 * k, -0.05 * k],
+                        heading: 0.4 * k,
+                        lateral_weight: [0.7, 1.3, 0.0, 2.0][i],
+                        lag_weight: 0.3 * k,
+                        contact_weight: 0.2 * k,
+                    }
+                })
+                .collect();
+            p.set_references(&refs);
         }
         p
     }

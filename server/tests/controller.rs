@@ -138,15 +138,19 @@ fn a_missed_deadline_replays_the_previous_plan_then_stops() {
 
 #[test]
 fn a_goal_off_the_pushing_axis_gets_the_robot_moving() {
-    // Goal 60° to the left: turning in place is a stationary point of the
-    // terminal cost; the restarts must find a plan that moves the object.
+    // Goal 60° to the left under the terminal cost (routes off: a route
+    // would plan it as a tight turn): turning in place is a stationary
+    // point of the terminal cost; the restarts from rolled-out guesses must
+    // find a plan that moves the object.
     let mut c = Config::default();
     c.mpc.deadline_ms = 5000.0;
+    c.mpc.route_speed = 0.0;
     let mut ctl = Controller::new(c).unwrap();
     let model = ctl.config().model();
     let p = model.object_pose(&START);
     let goal = [p[0] + 0.5, p[1] + 0.866, 0.0];
     let out = ctl.step(&START, goal).unwrap();
+    assert!(out.restarted && out.solves >= 1, "{out:?}");
     let end = out.plan.object.last().unwrap();
     let moved = (end[0] - p[0]).hypot(end[1] - p[1]);
     assert!(moved > 0.1, "planned object motion {moved} m");

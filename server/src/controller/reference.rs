@@ -1,0 +1,300 @@
+//! The *reference* stage: a pure function from a tracking step's path, the
+//! box's place on it and the tuning to the per-stage references and
+//! weights the tracking OCP takes ([`crate::ocp::Reference`]), and its
+//! terminal goal. No solver inside: testable on its own.
+//!
+//! The reference of interval k is the point `k δt · speed` further along
+//! the path than the box's progress (after the actuation delay), never
+//! behind the box, so a box that lags is pulled on rather than towards a
+//! point it has passed; the error along the path weighs less than the
+//! error across it (`mpc.path_lag_fraction`), so a box that lags is pulled
+//! back onto the path, not along a chord. Past the end of a path that
+//! stops there the references run on in its last direction, so the box
+//! passes through the end (where the session stops) rather than stalling
+//! beside it; a path that holds its end puts them on the end with zero
+//! weight, so once the horizon reaches past it the problem is the pose
+//! goal's terminal cost on the last waypoint. A route's reference runs at
+//! its own speed on its turn and over its approach and at the cruise speed
+//! on the straight between ([`SpeedProfile`]), with heavier weights over
+//! its last metres (`mpc.route_finish_length`).
+
+use freepush_config::{BoxPath, PathFinish};
+
+use super::goal::Tracking;
+use super::tuning::{ControllerTuning, StraightTuning};
+use crate::config::Config;
+use crate::ocp::Reference;
+
+/// What a tracking solve is given: a reference per planned state
+/// `xᵏ`, k = 1..=N (index k-1), and the terminal goal.
+#[derive(Debug, Clone, PartialEq)]
+pub struct References {
+    pub stages: Vec<Reference>,
+    pub goal: [f64; 3],
+}
+
+/// The references of a tracking step along `t.path`, the plan starting
+/// `delay` periods after the measured box.
+pub(super) fn references(
+    t: &Tracking,
+    config: &Config,
+    tuning: &ControllerTuning,
+    delay: usize,
+) -> References {
+    let path = &*t.path;
+    let weight = t.weight;
+    let (n, dt) = (config.mpc.horizon, config.mpc.dt);
+    let lag_weight = weight * config.mpc.path_lag_fraction;
+    let run_through = path.finish() == PathFinish::Stop;
+    let end = path.end_goal();
+    let length = path.length();
+    let contact_weight = config.mpc.contact_angle_weight;
+    // The reference at arc length s, `straight` there: on the path, or
+    // past its end.
+    let reference = |s: f64, straight: bool| -> Reference {
+        if s <= length {
+            Reference {
+                point: path.point_at(s),
+                heading: path.heading_at(s),
+                lateral_weight: weight,
+                lag_weight,
+                contact_weight: if straight { contact_weight } else { 0.0 },
+            }
+        } else if run_through {
+            let (sin, cos) = end[2].sin_cos();
+            Reference {
+                point: [end[0] + (s - length) * cos, end[1] + (s - length) * sin],
+                heading: end[2],
+                lateral_weight: weight,
+                lag_weight,
+                contact_weight,
+            }
+        } else {
+            Reference {
+                point: [end[0], end[1]],
+                heading: end[2],
+                lateral_weight: 0.0,
+                lag_weight: 0.0,
+                contact_weight,
+            }
+        }
+    };
+    // A route's finish: heavier weights over its last metres, so the box
+    // closes its lateral offset before it passes the goal.
+    let finish_from = match t.route {
+        Some(_) if config.mpc.route_finish_length > 0.0 => length - config.mpc.route_finish_length,
+        _ => f64::INFINITY,
+    };
+    let finish_factor = config.mpc.route_finish_factor;
+    // A route runs at its cruise speed on the straight; a path at its own
+    // speed throughout.
+    let profile = match t.route {
+        Some(r) => {
+            let profile = SpeedProfile::route(path, config.route_cruise_speed(), r.approach);
+            if r.slow {
+                profile.at_most(tuning.slow_finish.speed)
+            } else {
+                profile
+            }
+        }
+        None => SpeedProfile::constant(path),
+    };
+    // Whether the path is straight is judged once per reference: its
+    // contact weight and the speed on to the next one both need it.
+    let straight_at = |s: f64| straight_at(path, s, &tuning.straight);
+    let mut s = t.status.progress;
+    let mut straight = straight_at(s);
+    let mut advance = || {
+        s += profile.speed_at(s, straight) * dt;
+        straight = straight_at(s);
+        (s, straight)
+    };
+    // The plan starts `delay` periods after the measured box.
+    for _ in 0..delay {
+        advance();
+    }
+    let stages: Vec<Reference> = (0..n)
+        .map(|_| {
+            let (s, straight) = advance();
+            let mut r = reference(s, straight);
+            if s > finish_from {
+                r.lateral_weight *= finish_factor;
+                r.lag_weight *= finish_factor;
+            }
+            r
+        })
+        .collect();
+    // The terminal goal: the last reference, or the end of a path that
+    // holds it once the horizon reaches past it.
+    let s_end = s;
+    let last = stages[n - 1];
+    let goal = if s_end <= length || run_through {
+        [last.point[0], last.point[1], last.heading]
+    } else {
+        end
+    };
+    References { stages, goal }
+}
+
+/// How fast a tracking step's reference moves along its path.
+#[derive(Debug, Clone, Copy)]
+pub(super) struct SpeedProfile {
+    /// The path's own speed, m/s.
+    speed: f64,
+    /// Speed on the straight parts before `approach_from`, m/s.
+    cruise: f64,
+    /// Arc length from which the path's own speed holds again, m.
+    approach_from: f64,
+}
+
+impl SpeedProfile {
+    /// The path's speed throughout.
+    pub(super) fn constant(path: &BoxPath) -> Self {
+        Self {
+            speed: path.speed(),
+            cruise: path.speed(),
+            approach_from: f64::NEG_INFINITY,
+        }
+    }
+
+    /// A route's (`mpc.route_cruise_speed`): `cruise` on the straight parts
+    /// up to `approach` before the end, the route's own speed on its turns
+    /// (where the robot's turn rate bounds how fast the box can follow)
+    /// and over the approach (where the box's lateral swing must die down
+    /// before the goal).
+    pub(super) fn route(path: &BoxPath, cruise: f64, approach: f64) -> Self {
+        Self {
+            speed: path.speed(),
+            cruise,
+            approach_from: path.length() - approach,
+        }
+    }
+
+    /// The same, no faster than `limit` anywhere.
+    fn at_most(self, limit: f64) -> Self {
+        Self {
+            speed: self.speed.min(limit),
+            cruise: self.cruise.min(limit),
+            ..self
+        }
+    }
+
+    /// The reference's speed at arc length `s`, where the path is
+    /// `straight` or not ([`straight_at`]).
+    pub(super) fn speed_at(&self, s: f64, straight: bool) -> f64 {
+        if straight && s < self.approach_from {
+            self.cruise
+        } else {
+            self.speed
+        }
+    }
+}
+
+/// Whether `path` is straight at arc length `s` ([`StraightTuning`]).
+pub(super) fn straight_at(path: &BoxPath, s: f64, tuning: &StraightTuning) -> bool {
+    let turn = freepush_model::contact::wrap_angle(
+        path.heading_at(s + tuning.span) - path.heading_at(s - tuning.span),
+    );
+    turn.abs() < tuning.turn
+}
+
+#[cfg(test)]
+mod tests {
+    use std::sync::Arc;
+
+    use freepush_config::PathStatus;
+
+    use super::*;
+    use crate::controller::goal::RouteGoal;
+
+    /// A route step from the start of a route to `goal` (from the origin,
+    /// facing +x), the box on it, with the default approach.
+    fn route_step(config: &Config, goal: [f64; 2]) -> Tracking {
+        let points =
+            freepush_config::path::route([0.0; 3], goal, config.mpc.route_radius).expect("a route");
+        let path = BoxPath::new(points, None, config.mpc.route_speed, PathFinish::Stop).unwrap();
+        let status = PathStatus {
+            progress: 0.0,
+            remaining: path.length(),
+            lateral_error: 0.0,
+            end_distance: path.length(),
+        };
+        Tracking {
+            path: Arc::new(path),
+            status,
+            weight: config.mpc.route_weight,
+            route: Some(RouteGoal {
+                goal: [goal[0], goal[1], 0.0],
+                approach: config.mpc.route_approach_length,
+                slow: false,
+            }),
+            rerouted: false,
+        }
+    }
+
+    fn spacing(r: &References) -> Vec<f64> {
+        r.stages
+            .windows(2)
+            .map(|w| (w[1].point[0] - w[0].point[0]).hypot(w[1].point[1] - w[0].point[1]))
+            .collect()
+    }
+
+    #[test]
+    fn a_straight_route_spaces_its_references_at_the_cruise_speed_and_slows_when_asked() {
+        // 2 m straight ahead from rest: the horizon's 5 s at 0.3 m/s reach
+        // 1.5 m, short of the approach's last 0.5 m.
+        let config = Config::default();
+        let tuning = ControllerTuning::default();
+        let step = route_step(&config, [2.0, 0.0]);
+        let r = references(&step, &config, &tuning, 0);
+        assert_eq!(r.stages.len(), config.mpc.horizon);
+        assert!(spacing(&r).iter().all(|&d| (d - 0.03).abs() < 1e-9));
+        assert!(r
+            .stages
+            .iter()
+            .all(|s| s.lateral_weight == config.mpc.route_weight));
+        // The terminal goal is the last reference.
+        let last = r.stages.last().unwrap();
+        assert_eq!(r.goal, [last.point[0], last.point[1], last.heading]);
+        // A delay moves every reference on by its periods.
+        let delayed = references(&step, &config, &tuning, 2);
+        assert!((delayed.stages[0].point[0] - r.stages[2].point[0]).abs() < 1e-9);
+        // The slow finish caps the speed everywhere.
+        let mut slow = step.clone();
+        slow.route = slow.route.map(|g| RouteGoal { slow: true, ..g });
+        let s = references(&slow, &config, &tuning, 0);
+        let cap = tuning.slow_finish.speed * config.mpc.dt;
+        assert!(spacing(&s).iter().all(|&d| (d - cap).abs() < 1e-9));
+    }
+
+    #[test]
+    fn the_contact_weight_is_set_where_a_route_is_straight_and_only_there() {
+        let mut config = Config::default();
+        config.mpc.contact_angle_weight = 0.5;
+        let tuning = ControllerTuning::default();
+        let weights = |goal| -> Vec<f64> {
+            let r = references(&route_step(&config, goal), &config, &tuning, 0);
+            r.stages.iter().map(|s| s.contact_weight).collect()
+        };
+        assert!(weights([1.5, 0.0]).iter().all(|&w| w == 0.5));
+        // 45° to the left: the horizon begins on the route's arc, free, and
+        // ends on its line, weighed.
+        let (s, c) = std::f64::consts::FRAC_PI_4.sin_cos();
+        let w = weights([1.5 * c, 1.5 * s]);
+        assert_eq!(w[0], 0.0, "{w:?}");
+        assert_eq!(w[w.len() - 1], 0.5, "{w:?}");
+    }
+
+    #[test]
+    fn past_the_end_of_a_path_that_stops_the_references_run_on() {
+        let config = Config::default();
+        let tuning = ControllerTuning::default();
+        let mut step = route_step(&config, [0.3, 0.0]);
+        step.route = None;
+        let r = references(&step, &config, &tuning, 0);
+        let end = step.path.end_goal();
+        let last = r.stages.last().unwrap();
+        assert!(last.point[0] > end[0] + 0.5, "{last:?}");
+        assert_eq!(last.lateral_weight, config.mpc.route_weight);
+    }
+}
