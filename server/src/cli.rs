@@ -14,10 +14,12 @@ use freepush_proto::v1 as pb;
 use serde::{Deserialize, Serialize};
 
 use crate::config::MpcMode;
-use crate::controller::{Controller, StepOutput};
+use crate::controller::{Controller, ControllerTuning, StepOutput};
 pub use crate::error::CliError;
 use crate::sim::{run, RunLimits, RunOutcome, Scenario};
 use crate::Config;
+
+pub mod draws;
 
 fn read_stdin() -> Result<String, CliError> {
     let mut text = String::new();
@@ -201,6 +203,9 @@ pub struct ScenarioReport {
     pub rows: String,
     /// `free` or `stable` (`mpc.mode`).
     pub mode: String,
+    /// Realistic rows: the draw's first seed ([`Row::seed`]; `bench
+    /// --draws`); null for nominal rows, which draw nothing.
+    pub seed: Option<u64>,
     pub reached: bool,
     pub final_error_m: f64,
     pub sim_time_s: f64,
@@ -346,9 +351,14 @@ pub struct BenchReport {
     pub hessian: crate::HessianStrategy,
     /// The first seed of the realistic rows' draws ([`Row::seed`]).
     pub seed: u64,
-    /// Per plant, rows and mode: the figures of its pose goals within
-    /// [`SUMMARY_BEARING_DEG`] of the box's heading.
+    /// Draws of the realistic rows (`--draws`).
+    pub draws: usize,
+    /// Per plant, rows, mode and draw: the figures of its pose goals
+    /// within [`SUMMARY_BEARING_DEG`] of the box's heading.
     pub summaries: Vec<RowSummary>,
+    /// Per plant, rows and mode: each scenario and the row summary over
+    /// the draws, median and worst ([`draws::OverDraws`]).
+    pub over_draws: Vec<draws::OverDraws>,
 }
 
 /// Pose goals up to this far off the box's heading, degrees, make a
@@ -363,6 +373,8 @@ pub struct RowSummary {
     pub plant: String,
     pub rows: String,
     pub mode: String,
+    /// The draw's first seed (realistic rows), as [`ScenarioReport::seed`].
+    pub seed: Option<u64>,
     /// Pose goals within the bearing.
     pub scenarios: usize,
     pub reached: usize,
@@ -375,7 +387,7 @@ pub struct RowSummary {
     pub max_server_time_ms: f64,
 }
 
-/// The [`RowSummary`] of each plant, rows and mode of `reports`, in the
+/// The [`RowSummary`] of each plant, rows, mode and draw of `reports`, in the
 /// order they first appear; one with no pose goal within the bearing
 /// makes none.
 pub fn summaries(reports: &[ScenarioReport]) -> Vec<RowSummary> {
@@ -385,9 +397,9 @@ pub fn summaries(reports: &[ScenarioReport]) -> Vec<RowSummary> {
             .is_some_and(|b| b.abs() <= SUMMARY_BEARING_DEG + 1e-6)
     };
     for r in reports.iter().filter(within) {
-        let at = out
-            .iter()
-            .position(|(s, _)| (&s.plant, &s.rows, &s.mode) == (&r.plant, &r.rows, &r.mode));
+        let at = out.iter().position(|(s, _)| {
+            (&s.plant, &s.rows, &s.mode, s.seed) == (&r.plant, &r.rows, &r.mode, r.seed)
+        });
         let (summary, ratios) = match at {
             Some(i) => &mut out[i],
             None => {
@@ -396,6 +408,7 @@ pub fn summaries(reports: &[ScenarioReport]) -> Vec<RowSummary> {
                         plant: r.plant.clone(),
                         rows: r.rows.clone(),
                         mode: r.mode.clone(),
+                        seed: r.seed,
                         scenarios: 0,
                         reached: 0,
                         median_time_ratio: None,
@@ -476,6 +489,7 @@ pub fn report_of(
         plant: row.plant.as_str().into(),
         rows: row.rows().into(),
         mode: mode_name(mode).into(),
+        seed: row.realistic.then_some(row.seed),
         reached: out.reached,
         box_travel_m: out.box_travel(),
         plant_mu,
@@ -521,6 +535,20 @@ pub fn report_of(
             .iter()
             .map(|s| ms(s.step_time))
             .fold(0.0, f64::max),
+    }
+}
+
+/// Loads a controller tuning file (partial JSON, `bench --tuning`), or the
+/// defaults.
+pub fn load_tuning(path: Option<&std::path::Path>) -> Result<ControllerTuning, CliError> {
+    match path {
+        None => Ok(ControllerTuning::default()),
+        Some(p) => {
+            let text = std::fs::read_to_string(p)
+                .map_err(|e| CliError::Input(format!("{}: {e}", p.display())))?;
+            ControllerTuning::from_json(&text)
+                .map_err(|e| CliError::Input(format!("{}: {e}", p.display())))
+        }
     }
 }
 
@@ -573,6 +601,9 @@ pub struct Row {
     /// The physics plant's robot-face friction instead of its default
     /// (`bench --plant-contact-mu`).
     pub contact_mu: Option<f64>,
+    /// Which draw of `bench --draws` this row belongs to (0 for the first;
+    /// each draw runs on a controller of its own, as a separate run would).
+    pub draw: usize,
 }
 
 impl Row {
@@ -628,19 +659,28 @@ impl Row {
     }
 }
 
+/// Seeds between the draws of `bench --draws`: draw `d` of the realistic
+/// rows starts at `seed + DRAW_SPACING · d`, so no two draws share a box
+/// (a draw's scenarios use the seeds after its first).
+pub const DRAW_SPACING: u64 = 100;
+
 /// Rows of `bench`: every plant asked for, each nominal and realistic,
-/// the realistic ones drawn from `seed` on ([`Row::seed`]).
-pub fn rows(plants: &[PlantKind], realistic: Option<bool>, seed: u64) -> Vec<Row> {
+/// the realistic ones drawn from `seed` on ([`Row::seed`]), `draws` times
+/// ([`DRAW_SPACING`] apart; the nominal rows, which draw nothing, once).
+pub fn rows(plants: &[PlantKind], realistic: Option<bool>, seed: u64, draws: usize) -> Vec<Row> {
     let mut out = Vec::new();
-    for &plant in plants {
-        for r in [false, true] {
-            if realistic.is_none_or(|want| want == r) {
-                out.push(Row {
-                    plant,
-                    realistic: r,
-                    seed,
-                    contact_mu: None,
-                });
+    for draw in 0..draws.max(1) {
+        for &plant in plants {
+            for r in [false, true] {
+                if realistic.is_none_or(|want| want == r) && (r || draw == 0) {
+                    out.push(Row {
+                        plant,
+                        realistic: r,
+                        seed: seed.wrapping_add(DRAW_SPACING * draw as u64),
+                        contact_mu: None,
+                        draw,
+                    });
+                }
             }
         }
     }
@@ -663,17 +703,30 @@ pub struct TemplateUse {
     pub seeded: bool,
 }
 
+/// The controller `bench` runs: its configuration, its tuning (`--tuning`)
+/// and its use of templates.
+#[derive(Debug, Clone)]
+pub struct BenchController {
+    pub config: Config,
+    pub tuning: ControllerTuning,
+    pub templates: TemplateUse,
+}
+
 /// `bench`: the reference scenarios in closed loop on each row set, with
 /// latency figures, in each of `modes` (none: the configuration's own).
 pub fn bench(
-    config: Config,
+    controller: BenchController,
     rows: &[Row],
     names: &[String],
     modes: &[MpcMode],
     limits: RunLimits,
-    templates: TemplateUse,
     output: BenchOutput<'_>,
 ) -> Result<(), CliError> {
+    let BenchController {
+        config,
+        tuning,
+        templates,
+    } = controller;
     let BenchOutput { json, mut trace } = output;
     let scenarios = select_scenarios(&config, names)?;
     let modes = if modes.is_empty() {
@@ -685,15 +738,16 @@ pub fn bench(
     let mut cold = Latencies::new();
     let (mut cold_rollout, mut cold_template) = (Latencies::new(), Latencies::new());
     let mut seeding = Vec::new();
-    for &mode in &modes {
+    let draws = rows.iter().map(|r| r.draw + 1).max().unwrap_or(0);
+    for (draw, &mode) in (0..draws).flat_map(|d| modes.iter().map(move |m| (d, m))) {
         let mut config = config.clone();
         config.mpc.mode = mode;
         // A setting the mode refuses is the caller's (--mode with --config).
         config
             .validate()
             .map_err(|e| CliError::Input(format!("--mode {}: {e}", mode_name(mode))))?;
-        let mut controller =
-            Controller::new(config.clone()).map_err(|e| CliError::Runtime(e.to_string()))?;
+        let mut controller = Controller::with_tuning(config.clone(), tuning)
+            .map_err(|e| CliError::Runtime(e.to_string()))?;
         controller.use_templates(templates.on);
         if templates.seeded {
             let started = Instant::now();
@@ -706,7 +760,7 @@ pub fn bench(
                 eprintln!("seeded {kept} templates in {took_ms:.0} ms");
             }
         }
-        for row in rows {
+        for row in rows.iter().filter(|r| r.draw == draw) {
             for (index, scenario) in scenarios.iter().enumerate() {
                 if !json {
                     eprintln!(
@@ -743,6 +797,7 @@ pub fn bench(
     }
     let median = |l: &Latencies| (l.count() > 0).then(|| l.quantile_ms(0.5));
     let row_summaries = summaries(&reports);
+    let over_draws = draws::over_draws(&reports, &row_summaries);
     let report = BenchReport {
         cold_solve_ms: cold.quantile_ms(0.5),
         cold_rollout_ms: median(&cold_rollout),
@@ -752,7 +807,9 @@ pub fn bench(
         horizon: config.mpc.horizon,
         hessian: config.mpc.hessian,
         seed: rows.first().map_or(0, |r| r.seed),
+        draws,
         summaries: row_summaries,
+        over_draws,
     };
     if json {
         return print_json(&report);
@@ -825,11 +882,13 @@ pub fn bench(
     }
     for s in &report.summaries {
         let ratio = |r: Option<f64>| r.map_or("-".to_string(), |r| format!("{r:.2}"));
+        let seed = s.seed.map_or(String::new(), |d| format!(" seed {d}"));
         println!(
-            "  {} {} {}: {}/{} reached, time ratio median {} max {}, new routes {}, longest step {:.1} ms",
+            "  {} {} {}{}: {}/{} reached, time ratio median {} max {}, new routes {}, longest step {:.1} ms",
             s.plant,
             s.rows,
             s.mode,
+            seed,
             s.reached,
             s.scenarios,
             ratio(s.median_time_ratio),
@@ -837,6 +896,9 @@ pub fn bench(
             s.reroutes,
             s.max_server_time_ms
         );
+    }
+    if report.draws > 1 {
+        draws::print_table(&report.over_draws);
     }
     Ok(())
 }
@@ -983,7 +1045,7 @@ mod tests {
 
     #[test]
     fn rows_cover_each_plant_nominal_then_realistic() {
-        let r = rows(&[PlantKind::Physics, PlantKind::Model], None, 0);
+        let r = rows(&[PlantKind::Physics, PlantKind::Model], None, 0, 1);
         let names: Vec<_> = r.iter().map(|r| (r.plant.as_str(), r.rows())).collect();
         assert_eq!(
             names,
@@ -994,13 +1056,35 @@ mod tests {
                 ("model", "realistic")
             ]
         );
-        assert_eq!(rows(&[PlantKind::Model], Some(true), 0).len(), 1);
+        assert_eq!(rows(&[PlantKind::Model], Some(true), 0, 1).len(), 1);
+    }
+
+    #[test]
+    fn draws_repeat_the_realistic_rows_100_seeds_apart_and_the_nominal_ones_not() {
+        let r = rows(&[PlantKind::Physics, PlantKind::Model], None, 5, 3);
+        let got: Vec<_> = r
+            .iter()
+            .map(|r| (r.draw, r.plant.as_str(), r.rows(), r.seed))
+            .collect();
+        assert_eq!(
+            got,
+            [
+                (0, "physics", "nominal", 5),
+                (0, "physics", "realistic", 5),
+                (0, "model", "nominal", 5),
+                (0, "model", "realistic", 5),
+                (1, "physics", "realistic", 105),
+                (1, "model", "realistic", 105),
+                (2, "physics", "realistic", 205),
+                (2, "model", "realistic", 205),
+            ]
+        );
     }
 
     #[test]
     fn realistic_rows_draw_each_scenario_from_the_seed_on() {
         let config = Config::default();
-        let realistic = |seed| rows(&[PlantKind::Model], Some(true), seed).remove(0);
+        let realistic = |seed| rows(&[PlantKind::Model], Some(true), seed, 1).remove(0);
         let (a, b) = (realistic(0), realistic(100));
         assert_eq!(a.settings(3).mismatch.seed, 3);
         assert_eq!(b.settings(3).mismatch.seed, 103);
@@ -1009,14 +1093,14 @@ mod tests {
         assert_ne!(a.plant_mu(&config, 3), b.plant_mu(&config, 3));
         assert_eq!(b.plant_mu(&config, 3), realistic(100).plant_mu(&config, 3));
         // Nominal rows draw nothing.
-        let nominal = rows(&[PlantKind::Model], Some(false), 100).remove(0);
+        let nominal = rows(&[PlantKind::Model], Some(false), 100, 1).remove(0);
         assert_eq!(nominal.plant_mu(&config, 3), config.object.mu);
     }
 
     #[test]
     fn a_plant_contact_mu_reaches_every_row_s_physics_plant() {
         let default = freepush_plant::PhysicsSettings::default().contact_mu;
-        for mut row in rows(&[PlantKind::Physics], None, 0) {
+        for mut row in rows(&[PlantKind::Physics], None, 0, 1) {
             assert_eq!(row.settings(2).physics.contact_mu, default);
             row.contact_mu = Some(0.3);
             assert_eq!(row.settings(2).physics.contact_mu, 0.3);
@@ -1030,7 +1114,7 @@ mod tests {
             assert_eq!(with, without);
         }
         assert_eq!(
-            rows(&[PlantKind::Model], None, 0)[0].plant_contact_mu(),
+            rows(&[PlantKind::Model], None, 0, 1)[0].plant_contact_mu(),
             None
         );
     }

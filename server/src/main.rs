@@ -77,6 +77,17 @@ enum Command {
         /// check that a result is not one draw's luck.
         #[arg(long, default_value_t = 0)]
         seed: u64,
+        /// Draws of the realistic rows: draw d starts at seed + 100 d
+        /// (`--draws 7`: seeds 0, 100, …, 600), each on a controller of its
+        /// own; the report adds each scenario and row summary over the
+        /// draws, median and worst (`over_draws`). Nominal rows run once.
+        #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..=100))]
+        draws: u32,
+        /// The controller's tuning (JSON, the fields to change of
+        /// `ControllerTuning`; not a user setting): to measure a rule by
+        /// configuration.
+        #[arg(long, hide = true)]
+        tuning: Option<PathBuf>,
         /// The physics plant's robot-face friction coefficient (default
         /// that of `plant.physics.contact_mu`, 0.1), to measure how much
         /// the contact friction the controller's model leaves out (or
@@ -131,6 +142,8 @@ fn run(cli: Cli) -> Result<bool, CliError> {
             no_templates,
             no_seed_templates,
             seed,
+            draws,
+            tuning,
             plant_contact_mu,
             trace,
         }) => {
@@ -139,7 +152,12 @@ fn run(cli: Cli) -> Result<bool, CliError> {
             } else {
                 plants
             };
-            let mut rows = cli::rows(&plants, rows.map(|r| r == "realistic"), seed);
+            let mut rows = cli::rows(
+                &plants,
+                rows.map(|r| r == "realistic"),
+                seed,
+                draws as usize,
+            );
             // The range of a session's goal_tolerance; an hour of simulated time.
             check_range("--goal-tolerance", goal_tolerance, 0.001, 10.0)
                 .and_then(|()| check_range("--time-limit", time_limit, 0.1, 3600.0))
@@ -171,17 +189,20 @@ fn run(cli: Cli) -> Result<bool, CliError> {
                 })
                 .transpose()?;
             cli::bench(
-                cli::load_config(config.as_deref())?,
+                cli::BenchController {
+                    config: cli::load_config(config.as_deref())?,
+                    tuning: cli::load_tuning(tuning.as_deref())?,
+                    templates: cli::TemplateUse {
+                        on: !no_templates,
+                        seeded: !no_templates && !no_seed_templates,
+                    },
+                },
                 &rows,
                 &scenarios,
                 &modes,
                 freepush_server::sim::RunLimits {
                     tolerance: goal_tolerance,
                     time_limit,
-                },
-                cli::TemplateUse {
-                    on: !no_templates,
-                    seeded: !no_templates && !no_seed_templates,
                 },
                 cli::BenchOutput {
                     json,
@@ -208,6 +229,7 @@ fn run(cli: Cli) -> Result<bool, CliError> {
                 realistic,
                 seed: 0,
                 contact_mu: None,
+                draw: 0,
             },
             &scenario,
         ),

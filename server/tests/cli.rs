@@ -243,3 +243,68 @@ fn bench_trace_to_an_unwritable_path_is_a_clear_error() {
         "{err}"
     );
 }
+
+#[test]
+fn bench_draws_report_each_scenario_over_the_draws_median_and_worst() {
+    let v = json(&run(
+        &[
+            "bench",
+            "--json",
+            "--scenario",
+            "straight_1.5m",
+            "--plant",
+            "model",
+            "--rows",
+            "realistic",
+            "--draws",
+            "2",
+        ],
+        "",
+    ));
+    let scenarios = v["scenarios"].as_array().unwrap();
+    let seeds: Vec<_> = scenarios
+        .iter()
+        .map(|s| s["seed"].as_u64().unwrap())
+        .collect();
+    assert_eq!(seeds, [0, 100]);
+    assert_eq!(v["draws"], 2);
+    let groups = v["over_draws"].as_array().unwrap();
+    assert_eq!(groups.len(), 1, "{groups:?}");
+    let s = &groups[0]["per_scenario"][0];
+    assert_eq!(
+        (&s["name"], &s["draws"]),
+        (&"straight_1.5m".into(), &2.into())
+    );
+    let ratios: Vec<f64> = scenarios
+        .iter()
+        .filter(|s| s["reached"] == true)
+        .map(|s| s["time_ratio"].as_f64().unwrap())
+        .collect();
+    // The straight push arrives on the model plant whatever the draw.
+    assert_eq!(ratios.len(), 2, "{scenarios:?}");
+    assert_eq!(s["reached"], 2);
+    let worst = ratios[0].max(ratios[1]);
+    let median = 0.5 * (ratios[0] + ratios[1]);
+    assert!((s["time_ratio"]["worst"].as_f64().unwrap() - worst).abs() < 1e-12);
+    assert!((s["time_ratio"]["median"].as_f64().unwrap() - median).abs() < 1e-12);
+}
+
+#[test]
+fn a_bad_tuning_file_is_refused_naming_the_field() {
+    let path = std::env::temp_dir().join(format!("freepush-tuning-{}.json", std::process::id()));
+    std::fs::write(&path, r#"{"calm": {"look": -1}}"#).unwrap();
+    let out = run(
+        &[
+            "bench",
+            "--tuning",
+            path.to_str().unwrap(),
+            "--scenario",
+            "straight_1.5m",
+        ],
+        "",
+    );
+    let _ = std::fs::remove_file(&path);
+    assert_eq!(out.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("tuning.calm.look"), "{err}");
+}
