@@ -14,7 +14,8 @@
 pub mod adapt;
 pub mod convert;
 pub mod mpc;
-pub mod path;
+/// Box paths, from their own crate (re-exported where they always were).
+pub use freepush_path as path;
 
 pub use adapt::AdaptationSettings;
 pub use convert::ProtoDefaults;

@@ -17,7 +17,9 @@ pub mod physics;
 pub mod sensing;
 pub mod settings;
 
-pub use physics::{PhysicsPlant, PhysicsSettings};
+#[cfg(feature = "physics")]
+pub use physics::PhysicsPlant;
+pub use physics::PhysicsSettings;
 pub use sensing::{Sensed, SensingSettings};
 
 pub use settings::{Mismatch, PlantKind, PlantSettings};

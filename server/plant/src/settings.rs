@@ -7,7 +7,9 @@ use rand::{Rng, SeedableRng};
 use serde::{Deserialize, Serialize};
 
 use crate::model::ModelPlant;
-use crate::physics::{PhysicsPlant, PhysicsSettings};
+#[cfg(feature = "physics")]
+use crate::physics::PhysicsPlant;
+use crate::physics::PhysicsSettings;
 use crate::sensing::{Sensed, SensingSettings};
 use crate::Plant;
 
@@ -145,8 +147,17 @@ impl PlantSettings {
         let truth = self.mismatch.apply(object);
         let inner: Box<dyn Plant> = match self.kind {
             PlantKind::Model => Box::new(ModelPlant::new(Model::new(*robot, truth), *start, dt)),
+            #[cfg(feature = "physics")]
             PlantKind::Physics => {
                 Box::new(PhysicsPlant::new(robot, &truth, &self.physics, start, dt)?)
+            }
+            #[cfg(not(feature = "physics"))]
+            PlantKind::Physics => {
+                return Err(ParamError::new(
+                    "plant",
+                    "this build has no physics plant (the `physics` feature of freepush-plant, \
+                     the `demo` feature of freepush-client)",
+                ))
             }
         };
         Ok(Box::new(Sensed::new(inner, &self.sensing)?))
@@ -156,6 +167,22 @@ impl PlantSettings {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[cfg(not(feature = "physics"))]
+    #[test]
+    fn without_the_physics_feature_a_physics_plant_is_refused_by_name() {
+        let robot = RobotParams::default();
+        let object = ObjectParams::default();
+        let start = [0.0; freepush_model::NX];
+        let e = PlantSettings::nominal(PlantKind::Physics)
+            .build(&robot, &object, &start, 0.1)
+            .err()
+            .expect("refused");
+        assert_eq!(e.field, "plant");
+        assert!(PlantSettings::nominal(PlantKind::Model)
+            .build(&robot, &object, &start, 0.1)
+            .is_ok());
+    }
 
     #[test]
     fn mismatch_stays_within_its_fraction_and_is_repeatable() {

@@ -1,7 +1,7 @@
 //! The *goal* stage: what a step plans towards. A pose goal is planned
 //! along a route by default ([`crate::config::MpcSettings::route_speed`]):
 //! the first step for a goal draws an arc and a line from the box to it
-//! ([`freepush_config::path::route`]), or a tighter turn for a goal inside
+//! ([`super::route::route`]), or a tighter turn for a goal inside
 //! the turning circle and ahead of the box, and every step tracks it as a
 //! path; once the box has come to the route's end beside the goal (or has
 //! swung wide of a tight turn) the terminal cost alone finishes, and a box
@@ -268,7 +268,7 @@ fn plan_route(
     // straight on first (BENCHMARKS.md section 4).
     let t = &tuning.tight_turn;
     let tight = t.enabled
-        && freepush_config::path::inside_turn(start, target, radius)
+        && super::route::inside_turn(start, target, radius)
         && bearing.abs() < super::tuning::radians(t.lead_in_bearing_deg);
     let (radius, speed) = if tight {
         let distance = (target[0] - start[0]).hypot(target[1] - start[1]);
@@ -285,7 +285,7 @@ fn plan_route(
         (Some(radius), speed)
     };
     radius
-        .and_then(|r| freepush_config::path::route(start, target, r))
+        .and_then(|r| super::route::route(start, target, r, tuning.route.lead_in_margin))
         .and_then(|points| BoxPath::new(points, None, speed, PathFinish::Stop).ok())
         .map_or(Route::Terminal, |path| Route::Following {
             path: Arc::new(path),

@@ -30,6 +30,7 @@ mod goal;
 mod observe;
 mod output;
 pub mod reference;
+pub mod route;
 mod solve;
 pub mod tuning;
 

@@ -210,8 +210,8 @@ mod tests {
     /// A route step from the start of a route to `goal` (from the origin,
     /// facing +x), the box on it, with the default approach.
     fn route_step(config: &Config, goal: [f64; 2]) -> Tracking {
-        let points =
-            freepush_config::path::route([0.0; 3], goal, config.mpc.route_radius).expect("a route");
+        let points = crate::controller::route::route([0.0; 3], goal, config.mpc.route_radius, 1.0)
+            .expect("a route");
         let path = BoxPath::new(points, None, config.mpc.route_speed, PathFinish::Stop).unwrap();
         let status = PathStatus {
             progress: 0.0,

@@ -145,7 +145,7 @@ fn the_delay_is_planned_for_as_estimated() {
 /// long), then a line of about 0.99 m. Also the arc's length.
 fn left45_route() -> (BoxPath, f64) {
     let goal = [1.5 * FRAC_PI_4.cos(), 1.5 * FRAC_PI_4.sin()];
-    let points = freepush_config::path::route([0.0; 3], goal, 0.6).unwrap();
+    let points = super::route::route([0.0; 3], goal, 0.6, 1.0).unwrap();
     let path = BoxPath::new(points, None, 0.2, PathFinish::Stop).unwrap();
     let arc = 0.6 * path.heading_at(path.length());
     (path, arc)

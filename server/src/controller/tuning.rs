@@ -268,6 +268,10 @@ pub struct RouteTuning {
     /// moving the target beyond the goal by the observed offset) did not
     /// reach more goals (BENCHMARKS.md section 4). Default 2.
     pub max_reroutes: u32,
+    /// How far outside the turning circle, as a fraction of its radius, a
+    /// route with a lead-in (for a goal beside or behind the box) puts the
+    /// goal, so that what is left of the approach is straight. Default 1.
+    pub lead_in_margin: f64,
 }
 
 impl Default for RouteTuning {
@@ -275,6 +279,7 @@ impl Default for RouteTuning {
         Self {
             end: 0.01,
             max_reroutes: 2,
+            lead_in_margin: 1.0,
         }
     }
 }
@@ -282,6 +287,12 @@ impl Default for RouteTuning {
 impl RouteTuning {
     fn validate(&self) -> Result<(), ParamError> {
         check_range("tuning.route.end", self.end, 0.0, 10.0)?;
+        check_range(
+            "tuning.route.lead_in_margin",
+            self.lead_in_margin,
+            0.0,
+            10.0,
+        )?;
         if self.max_reroutes > 100 {
             return Err(ParamError::new(
                 "tuning.route.max_reroutes",
