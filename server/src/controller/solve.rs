@@ -251,7 +251,9 @@ impl Solve {
                 // sessions on this worker. Otherwise start another guess only
                 // if a solve like the last one still fits.
                 if let Some((_, sol)) = &attempts.best {
-                    if !self.is_stuck(&sol.x, restart_tuning) || left < last_solve * 3 / 2 {
+                    if !self.is_stuck(&sol.x, restart_tuning)
+                        || left < last_solve.mul_f64(tuning.solve.next_solve_factor)
+                    {
                         break;
                     }
                 }

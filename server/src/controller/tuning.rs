@@ -87,6 +87,10 @@ pub struct SolveTuning {
     /// its set-up and first iteration alone take about that (cold,
     /// N = 50). Default 4.
     pub min_restart_solve_ms: f64,
+    /// Another restart guess is solved only if this many times the last
+    /// restart solve's time is left: a solve like the last one must fit.
+    /// Default 1.5.
+    pub next_solve_factor: f64,
     /// Fraction of the budget a template's solve may take at most, so
     /// that a template that turns out a poor start leaves the rollouts
     /// time for theirs. Default 0.5.
@@ -110,6 +114,7 @@ impl Default for SolveTuning {
             margin_ms: 3.0,
             margin_fraction: 0.1,
             min_restart_solve_ms: 4.0,
+            next_solve_factor: 1.5,
             template_fraction: 0.5,
             goal_change: 0.05,
             seed_deadline_ms: 500.0,
@@ -131,6 +136,12 @@ impl SolveTuning {
             self.min_restart_solve_ms,
             0.0,
             1000.0,
+        )?;
+        check_range(
+            "tuning.solve.next_solve_factor",
+            self.next_solve_factor,
+            0.0,
+            100.0,
         )?;
         check_range(
             "tuning.solve.template_fraction",
