@@ -11,7 +11,7 @@
 //! best-scoring `L` only when it explains the window clearly better than
 //! the current one: while commands hardly change, every delay fits alike
 //! and the estimate stays where it is. Until the window has filled, the
-//! scores run over the periods there are (at least [`MIN_SCORED`]), with
+//! scores run over the periods there are (at least [`DelayTuning::min_scored`]), with
 //! the delays that so many periods can tell apart: a delivery's first
 //! seconds, its turn on the spot, are the ones a wrong delay costs most.
 //!
@@ -25,23 +25,64 @@ use std::collections::VecDeque;
 
 use crate::config::MAX_DELAY_PERIODS;
 
-/// Periods of measurements scored.
-pub const WINDOW: usize = 30;
-/// Fewest periods a score runs over, before the window has filled.
-pub const MIN_SCORED: usize = 5;
-/// A delay is taken up when its score is below this fraction of the
-/// current one's...
-const SWITCH_RATIO: f64 = 0.5;
-/// ...and better by at least this much per scored period, (m/s)²: the
-/// velocity loop's own error does not move the estimate.
-const SWITCH_MARGIN: f64 = 1e-4;
-/// Length that turns a turn-rate error into a speed, m (about the robot's
-/// radius: the speed of its rim).
-const OMEGA_LENGTH: f64 = 0.3;
+/// The estimator's tuning (part of the controller's,
+/// [`crate::controller::ControllerTuning`]; not a user setting).
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct DelayTuning {
+    /// Periods of measurements scored. Default 30.
+    pub window: usize,
+    /// Fewest periods a score runs over, before the window has filled.
+    /// Default 5.
+    pub min_scored: usize,
+    /// A delay is taken up when its score is below this fraction of the
+    /// current one's... Default 0.5.
+    pub switch_ratio: f64,
+    /// ...and better by at least this much per scored period, (m/s)²: the
+    /// velocity loop's own error does not move the estimate. Default 1e-4.
+    pub switch_margin: f64,
+    /// Length that turns a turn-rate error into a speed, m (about the
+    /// robot's radius: the speed of its rim). Default 0.3.
+    pub omega_length: f64,
+}
+
+impl Default for DelayTuning {
+    fn default() -> Self {
+        Self {
+            window: 30,
+            min_scored: 5,
+            switch_ratio: 0.5,
+            switch_margin: 1e-4,
+            omega_length: 0.3,
+        }
+    }
+}
+
+impl DelayTuning {
+    pub fn validate(&self) -> Result<(), freepush_model::ParamError> {
+        use freepush_model::params::check_range;
+        let count = |field: &str, v: usize, lo: usize, hi: usize| {
+            if (lo..=hi).contains(&v) {
+                Ok(())
+            } else {
+                Err(freepush_model::ParamError::new(
+                    field,
+                    format!("must be in [{lo}, {hi}], got {v}"),
+                ))
+            }
+        };
+        count("tuning.delay.window", self.window, 2, 1000)?;
+        count("tuning.delay.min_scored", self.min_scored, 1, self.window)?;
+        check_range("tuning.delay.switch_ratio", self.switch_ratio, 0.0, 1.0)?;
+        check_range("tuning.delay.switch_margin", self.switch_margin, 0.0, 1.0)?;
+        check_range("tuning.delay.omega_length", self.omega_length, 0.0, 10.0)
+    }
+}
 
 /// The delay estimate and what it is made from.
 #[derive(Debug, Clone)]
 pub struct DelayEstimator {
+    tuning: DelayTuning,
     delay: usize,
     /// Commands sent, oldest first; the last is the latest step's.
     commands: VecDeque<[f64; 2]>,
@@ -52,11 +93,12 @@ pub struct DelayEstimator {
 
 impl DelayEstimator {
     /// Starts at `prior` periods.
-    pub fn new(prior: usize) -> Self {
+    pub fn new(prior: usize, tuning: DelayTuning) -> Self {
         Self {
+            tuning,
             delay: prior.min(MAX_DELAY_PERIODS),
-            commands: VecDeque::with_capacity(WINDOW + MAX_DELAY_PERIODS + 2),
-            measured: VecDeque::with_capacity(WINDOW + 1),
+            commands: VecDeque::with_capacity(tuning.window + MAX_DELAY_PERIODS + 2),
+            measured: VecDeque::with_capacity(tuning.window + 1),
         }
     }
 
@@ -78,7 +120,7 @@ impl DelayEstimator {
             return; // nothing sent yet to compare with
         }
         self.measured.push_back([v, omega]);
-        if self.measured.len() > WINDOW {
+        if self.measured.len() > self.tuning.window {
             self.measured.pop_front();
         }
         self.update();
@@ -87,7 +129,7 @@ impl DelayEstimator {
     /// Records the command sent for the step just made.
     pub fn sent(&mut self, v: f64, omega: f64) {
         self.commands.push_back([v, omega]);
-        if self.commands.len() > WINDOW + MAX_DELAY_PERIODS + 1 {
+        if self.commands.len() > self.tuning.window + MAX_DELAY_PERIODS + 1 {
             self.commands.pop_front();
         }
     }
@@ -114,7 +156,7 @@ impl DelayEstimator {
                 let meas = self.measured[m - 1 - i];
                 let cmd = self.commands[c - 1 - lag - i];
                 let dv = meas[0] - cmd[0];
-                let dw = (meas[1] - cmd[1]) * OMEGA_LENGTH;
+                let dw = (meas[1] - cmd[1]) * self.tuning.omega_length;
                 dv * dv + dw * dw
             })
             .sum();
@@ -122,16 +164,17 @@ impl DelayEstimator {
     }
 
     fn update(&mut self) {
-        // The delays the history can score over at least MIN_SCORED
+        // The delays the history can score over at least `min_scored`
         // periods, all over the same periods: the window once it has
         // filled (and the commands reach back far enough for every delay).
         let (m, c) = (self.measured.len(), self.commands.len());
-        let Some(longest) = c.checked_sub(MIN_SCORED) else {
+        let min_scored = self.tuning.min_scored;
+        let Some(longest) = c.checked_sub(min_scored) else {
             return;
         };
         let highest = MAX_DELAY_PERIODS.min(longest);
         let n = m.min(c - highest);
-        if n < MIN_SCORED || self.delay > highest {
+        if n < min_scored || self.delay > highest {
             return;
         }
         let current = self.score(self.delay, n);
@@ -139,7 +182,7 @@ impl DelayEstimator {
             .map(|lag| (lag, self.score(lag, n)))
             .min_by(|a, b| a.1.total_cmp(&b.1));
         if let Some((lag, s)) = best {
-            if s < SWITCH_RATIO * current && current - s > SWITCH_MARGIN {
+            if s < self.tuning.switch_ratio * current && current - s > self.tuning.switch_margin {
                 self.delay = lag;
             }
         }
@@ -149,6 +192,10 @@ impl DelayEstimator {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The default tuning's window and shortest score.
+    const WINDOW: usize = 30;
+    const MIN_SCORED: usize = 5;
 
     /// A robot that applies each command `delay` periods late, its
     /// velocity reaching the applied command by the period's end; the
@@ -174,7 +221,7 @@ mod tests {
     fn the_delay_that_explains_the_velocities_is_found() {
         for truth in 0..=3 {
             for prior in [0, 1, 4] {
-                let mut est = DelayEstimator::new(prior);
+                let mut est = DelayEstimator::new(prior, DelayTuning::default());
                 drive(&mut est, truth, WINDOW + 20);
                 assert_eq!(est.delay(), truth, "truth {truth}, prior {prior}");
             }
@@ -187,7 +234,7 @@ mod tests {
         // enough commands behind them for the delays to be told apart.
         for truth in 0..=3 {
             for prior in [0, 1] {
-                let mut est = DelayEstimator::new(prior);
+                let mut est = DelayEstimator::new(prior, DelayTuning::default());
                 drive(&mut est, truth, MIN_SCORED + truth + 3);
                 assert_eq!(est.delay(), truth, "truth {truth}, prior {prior}");
             }
@@ -196,14 +243,14 @@ mod tests {
 
     #[test]
     fn too_short_a_history_leaves_the_prior() {
-        let mut est = DelayEstimator::new(0);
+        let mut est = DelayEstimator::new(0, DelayTuning::default());
         drive(&mut est, 2, MIN_SCORED);
         assert_eq!(est.delay(), 0);
     }
 
     #[test]
     fn steady_commands_leave_the_estimate_where_it_is() {
-        let mut est = DelayEstimator::new(1);
+        let mut est = DelayEstimator::new(1, DelayTuning::default());
         for _ in 0..3 * WINDOW {
             est.observe(0.2, 0.1);
             est.sent(0.2, 0.1);
@@ -213,7 +260,7 @@ mod tests {
 
     #[test]
     fn corrected_commands_replace_the_latest() {
-        let mut est = DelayEstimator::new(0);
+        let mut est = DelayEstimator::new(0, DelayTuning::default());
         est.sent(0.1, 0.0);
         est.sent(0.2, 0.0);
         est.sent(0.3, 0.0);

@@ -109,7 +109,7 @@ impl Controller {
         let options = ipopt_options(&config);
         Ok(Self {
             solve: Solve::new(&config, &options)?,
-            observer: observe::Observer::new(&config),
+            observer: observe::Observer::new(&config, tuning.delay),
             goals: Goals::new(),
             stall: Stall::default(),
             goal_tolerance: freepush_config::SessionSettings::default().goal_tolerance,

@@ -13,7 +13,7 @@ use freepush_model::{Model, State};
 use super::output::{Adjustment, Command};
 use crate::adapt::FrictionEstimator;
 use crate::config::{Config, MAX_DELAY_PERIODS};
-use crate::delay::DelayEstimator;
+use crate::delay::{DelayEstimator, DelayTuning};
 use crate::ocp::x_index;
 
 /// What the controller has observed and sent.
@@ -21,6 +21,7 @@ use crate::ocp::x_index;
 pub(super) struct Observer {
     /// The configured delay, `mpc.delay_periods` (the estimate's prior).
     prior_delay: usize,
+    delay_tuning: DelayTuning,
     dt: f64,
     substeps: usize,
     /// The commands of the last [`MAX_DELAY_PERIODS`] steps, oldest first:
@@ -34,7 +35,7 @@ pub(super) struct Observer {
 }
 
 impl Observer {
-    pub(super) fn new(config: &Config) -> Self {
+    pub(super) fn new(config: &Config, delay_tuning: DelayTuning) -> Self {
         let friction = config.adaptation.enabled.then(|| {
             FrictionEstimator::new(
                 config.adaptation,
@@ -45,13 +46,14 @@ impl Observer {
         });
         Self {
             prior_delay: config.mpc.delay_periods,
+            delay_tuning,
             dt: config.mpc.dt,
             substeps: config.mpc.substeps,
             in_flight: VecDeque::new(),
             delay_estimator: config
                 .mpc
                 .estimate_delay
-                .then(|| DelayEstimator::new(config.mpc.delay_periods)),
+                .then(|| DelayEstimator::new(config.mpc.delay_periods, delay_tuning)),
             friction,
         }
     }
@@ -61,7 +63,7 @@ impl Observer {
     pub(super) fn reset(&mut self) {
         self.in_flight.clear();
         if let Some(e) = &mut self.delay_estimator {
-            *e = DelayEstimator::new(self.prior_delay);
+            *e = DelayEstimator::new(self.prior_delay, self.delay_tuning);
         }
         if let Some(f) = &mut self.friction {
             f.reset();
@@ -191,7 +193,7 @@ mod tests {
         config.mpc.estimate_delay = false;
         let model = config.model();
         let (dt, substeps) = (config.mpc.dt, config.mpc.substeps);
-        let mut o = Observer::new(&config);
+        let mut o = Observer::new(&config, DelayTuning::default());
         let mut state: State = [0.0; NX];
         state[ix::V] = 0.2;
         state[ix::OMEGA] = -0.1;
@@ -208,7 +210,7 @@ mod tests {
         );
         // Without a delay the measured state is planned from as it is.
         config.mpc.delay_periods = 0;
-        let mut none = Observer::new(&config);
+        let mut none = Observer::new(&config, DelayTuning::default());
         none.set_in_flight(&[last]);
         assert_eq!(none.predict(&model, &state), state);
     }

@@ -118,7 +118,7 @@ fn the_delay_is_planned_for_as_estimated() {
         omega: 0.4 * (k as f64 * 0.3).cos(),
     };
     let mut sent = Vec::new();
-    for k in 0..crate::delay::WINDOW + 10 {
+    for k in 0..c.tuning().delay.window + 10 {
         let applied = k.checked_sub(3).map_or(Command::default(), command);
         let mut state: State = [0.0; NX];
         state[ix::V] = applied.v;

@@ -26,6 +26,8 @@ pub struct ControllerTuning {
     pub straight: StraightTuning,
     pub calm: CalmTuning,
     pub slow_finish: SlowFinishTuning,
+    /// The online delay estimator's (`mpc.estimate_delay`).
+    pub delay: crate::delay::DelayTuning,
 }
 
 impl ControllerTuning {
@@ -38,7 +40,8 @@ impl ControllerTuning {
         self.tight_turn.validate()?;
         self.straight.validate()?;
         self.calm.validate()?;
-        self.slow_finish.validate()
+        self.slow_finish.validate()?;
+        self.delay.validate()
     }
 
     /// Reads a partial JSON object (absent fields keep their defaults) and
