@@ -18,22 +18,87 @@ use freepush_model::{State, NX};
 
 use crate::ocp::x_index;
 
-/// Templates kept per configuration (about 17 kB each at N = 50: the primal
-/// and the three multiplier vectors); the oldest that was not seeded goes
-/// first.
-const CAPACITY: usize = 64;
+/// The templates' tuning (part of the controller's,
+/// [`crate::controller::ControllerTuning`]; not a user setting).
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct TemplateTuning {
+    /// Templates kept per configuration (about 17 kB each at N = 50: the
+    /// primal and the three multiplier vectors); the oldest that was not
+    /// seeded goes first. Default 64.
+    pub capacity: usize,
+    /// How far a template may be from the start it is used for: goal
+    /// position in the robot's frame, m (default 0.4); goal heading, rad
+    /// (default 0.6); and the robot-relative state `[v, ω, φ, d, φ̇, ḋ]` in
+    /// SI units (default `[0.1, 0.2, 0.2, 0.06, 0.2, 0.1]`). A template for
+    /// a goal 0.39 m away (15° at 1.5 m) still started the physics plant's
+    /// cold step in 4 iterations against 13 from a rollout (BENCHMARKS.md
+    /// section 6).
+    pub goal_position_tol: f64,
+    pub goal_heading_tol: f64,
+    pub state_tol: [f64; 6],
+    /// A new template replaces an old one this close (in units of the
+    /// tolerances), so that the kept ones spread over the goals seen.
+    /// Default 0.25.
+    pub same: f64,
+    /// Rates `[v, ω, φ̇, ḋ]` below which a start is at rest (see
+    /// [`Key::new`]). Default `[0.02, 0.05, 0.05, 0.02]`.
+    pub rest: [f64; 4],
+    /// The seeded grid's goals are at least this far from the box, m
+    /// ([`seed_goals`]). Default 0.75.
+    pub seed_min_distance: f64,
+}
 
-/// How far a template may be from the start it is used for: goal position
-/// in the robot's frame, m; goal heading, rad; and the robot-relative
-/// state `[v, ω, φ, d, φ̇, ḋ]` in SI units. A template for a goal 0.39 m
-/// away (15° at 1.5 m) still started the physics plant's cold step in 4
-/// iterations against 13 from a rollout (BENCHMARKS.md section 6).
-const GOAL_POSITION_TOL: f64 = 0.4;
-const GOAL_HEADING_TOL: f64 = 0.6;
-const STATE_TOL: [f64; 6] = [0.1, 0.2, 0.2, 0.06, 0.2, 0.1];
-/// A new template replaces an old one this close (in units of the
-/// tolerances), so that the kept ones spread over the goals seen.
-const SAME: f64 = 0.25;
+impl Default for TemplateTuning {
+    fn default() -> Self {
+        Self {
+            capacity: 64,
+            goal_position_tol: 0.4,
+            goal_heading_tol: 0.6,
+            state_tol: [0.1, 0.2, 0.2, 0.06, 0.2, 0.1],
+            same: 0.25,
+            rest: [0.02, 0.05, 0.05, 0.02],
+            seed_min_distance: 0.75,
+        }
+    }
+}
+
+impl TemplateTuning {
+    pub fn validate(&self) -> Result<(), freepush_model::ParamError> {
+        use freepush_model::params::check_range;
+        if !(1..=10_000).contains(&self.capacity) {
+            return Err(freepush_model::ParamError::new(
+                "tuning.templates.capacity",
+                format!("must be in [1, 10000], got {}", self.capacity),
+            ));
+        }
+        check_range(
+            "tuning.templates.goal_position_tol",
+            self.goal_position_tol,
+            1e-6,
+            100.0,
+        )?;
+        check_range(
+            "tuning.templates.goal_heading_tol",
+            self.goal_heading_tol,
+            1e-6,
+            10.0,
+        )?;
+        for (i, &t) in self.state_tol.iter().enumerate() {
+            check_range(&format!("tuning.templates.state_tol[{i}]"), t, 1e-9, 100.0)?;
+        }
+        check_range("tuning.templates.same", self.same, 0.0, 1.0)?;
+        for (i, &r) in self.rest.iter().enumerate() {
+            check_range(&format!("tuning.templates.rest[{i}]"), r, 0.0, 100.0)?;
+        }
+        check_range(
+            "tuning.templates.seed_min_distance",
+            self.seed_min_distance,
+            0.0,
+            100.0,
+        )
+    }
+}
 
 /// Rates `[v, ω, φ̇, ḋ]` below which a start is at rest: only such starts
 /// keep and use templates. A goal that changes while the box moves
@@ -41,7 +106,6 @@ const SAME: f64 = 0.25;
 /// under `freepush load` such templates cost more deadline misses than
 /// they saved (BENCHMARKS.md section 6).
 const REST_RATES: [usize; 4] = [ix::V, ix::OMEGA, ix::PHI_DOT, ix::D_DOT];
-const REST: [f64; 4] = [0.02, 0.05, 0.05, 0.02];
 
 /// The robot-relative part of a state, the part a rigid motion keeps.
 const RELATIVE: [usize; 6] = [ix::V, ix::OMEGA, ix::PHI, ix::D, ix::PHI_DOT, ix::D_DOT];
@@ -59,11 +123,16 @@ pub struct Key {
 impl Key {
     /// The key of a solve from `x0` towards the pose goal `goal` (world
     /// frame), of the tracking problem or the terminal-cost one; `None`
-    /// unless the robot and the box are at rest (`REST`).
-    pub fn new(tracking: bool, x0: &State, goal: [f64; 3]) -> Option<Self> {
+    /// unless the robot and the box are at rest (`tuning.rest`).
+    pub fn new(
+        tracking: bool,
+        x0: &State,
+        goal: [f64; 3],
+        tuning: &TemplateTuning,
+    ) -> Option<Self> {
         let at_rest = REST_RATES
             .iter()
-            .zip(REST)
+            .zip(tuning.rest)
             .all(|(&i, limit)| x0[i].abs() <= limit);
         at_rest.then(|| Self::any(tracking, x0, goal))
     }
@@ -89,7 +158,7 @@ impl Key {
 
     /// Distance to `other` in units of the tolerances (≤ 1: close enough),
     /// or `None` for the other problem.
-    fn distance(&self, other: &Key) -> Option<f64> {
+    fn distance(&self, other: &Key, tuning: &TemplateTuning) -> Option<f64> {
         if self.tracking != other.tracking {
             return None;
         }
@@ -99,12 +168,12 @@ impl Key {
             .state
             .iter()
             .zip(&other.state)
-            .zip(&STATE_TOL)
+            .zip(&tuning.state_tol)
             .map(|((a, b), tol)| (a - b).abs() / tol)
             .fold(0.0, f64::max);
         Some(
-            (position / GOAL_POSITION_TOL)
-                .max(heading / GOAL_HEADING_TOL)
+            (position / tuning.goal_position_tol)
+                .max(heading / tuning.goal_heading_tol)
                 .max(state),
         )
     }
@@ -124,22 +193,19 @@ struct Entry {
 pub struct Templates {
     /// Oldest first.
     entries: std::collections::VecDeque<Entry>,
-    /// Buffers for the templates still to come: all [`CAPACITY`] are
+    /// Buffers for the templates still to come: all `tuning.capacity` are
     /// allocated and written at the first insert, and a kept template is
     /// copied into one, so that filling the templates over the minutes adds
     /// no memory (a worker's remaining growth comes from elsewhere:
     /// BENCHMARKS.md section 6).
     spare: Vec<Solution>,
     enabled: bool,
+    tuning: TemplateTuning,
 }
 
 impl Default for Templates {
     fn default() -> Self {
-        Self {
-            entries: Default::default(),
-            spare: Vec::new(),
-            enabled: true,
-        }
+        Self::with_tuning(TemplateTuning::default())
     }
 }
 
@@ -156,6 +222,16 @@ fn buffer_like(like: &Solution) -> Solution {
 }
 
 impl Templates {
+    /// No templates yet, kept and used by `tuning`.
+    pub fn with_tuning(tuning: TemplateTuning) -> Self {
+        Self {
+            entries: Default::default(),
+            spare: Vec::new(),
+            enabled: true,
+            tuning,
+        }
+    }
+
     /// Turns templates off (none kept, none used) or on.
     pub fn set_enabled(&mut self, on: bool) {
         self.enabled = on;
@@ -183,11 +259,13 @@ impl Templates {
             return;
         }
         if self.entries.is_empty() && self.spare.is_empty() {
-            self.spare = (0..CAPACITY).map(|_| buffer_like(solution)).collect();
+            self.spare = (0..self.tuning.capacity)
+                .map(|_| buffer_like(solution))
+                .collect();
         }
-        let replaced = match self.nearest(&key, SAME) {
+        let replaced = match self.nearest(&key, self.tuning.same) {
             Some(i) => self.entries.remove(i),
-            None if self.entries.len() >= CAPACITY => {
+            None if self.entries.len() >= self.tuning.capacity => {
                 let oldest = self.entries.iter().position(|e| !e.seeded).unwrap_or(0);
                 self.entries.remove(oldest)
             }
@@ -226,7 +304,7 @@ impl Templates {
         self.entries
             .iter()
             .enumerate()
-            .filter_map(|(i, e)| key.distance(&e.key).map(|d| (i, d)))
+            .filter_map(|(i, e)| key.distance(&e.key, &self.tuning).map(|d| (i, d)))
             .filter(|&(_, d)| d <= within)
             .min_by(|a, b| a.1.total_cmp(&b.1))
             .map(|(i, _)| i)
@@ -250,23 +328,19 @@ impl Templates {
 /// apart from 0.5 m to 3 m ahead and 2 m to either side, at least 0.75 m
 /// from the box. Every goal of that area at least 1 m from the box is
 /// within 0.36 m of one, inside the 0.4 m a template is used for
-/// (`GOAL_POSITION_TOL`).
-pub fn seed_goals() -> Vec<[f64; 2]> {
+/// (`goal_position_tol`).
+pub fn seed_goals(tuning: &TemplateTuning) -> Vec<[f64; 2]> {
     let mut goals = Vec::new();
     for i in 1..=6 {
         for j in -4..=4 {
             let (x, y) = (0.5 * f64::from(i), 0.5 * f64::from(j));
-            if x.hypot(y) >= SEED_MIN_DISTANCE {
+            if x.hypot(y) >= tuning.seed_min_distance {
                 goals.push([x, y]);
             }
         }
     }
     goals
 }
-
-/// Grid points nearer the box than this are not seeded: the three
-/// nearest, 0.5 m ahead of it and 0.5 m ahead and to either side.
-const SEED_MIN_DISTANCE: f64 = 0.75;
 
 /// Moves a solution planned from the robot pose `from` to one planned
 /// from `to`: planned poses by the rigid motion between the two, the
@@ -295,6 +369,28 @@ fn move_solution(solution: &mut Solution, from: [f64; 3], to: [f64; 3], horizon:
 mod tests {
     use super::*;
 
+    /// The default capacity.
+    const CAPACITY: usize = 64;
+
+    fn key_of(tracking: bool, x0: &State, goal: [f64; 3]) -> Option<Key> {
+        Key::new(tracking, x0, goal, &TemplateTuning::default())
+    }
+
+    #[test]
+    fn the_default_tuning_is_valid_and_a_bad_one_is_named() {
+        let t = TemplateTuning::default();
+        t.validate().unwrap();
+        assert_eq!(t.capacity, CAPACITY);
+        let bad = TemplateTuning {
+            state_tol: [0.1, 0.2, 0.0, 0.06, 0.2, 0.1],
+            ..t
+        };
+        assert_eq!(
+            bad.validate().unwrap_err().field,
+            "tuning.templates.state_tol[2]"
+        );
+    }
+
     fn state(pose: [f64; 3], phi: f64) -> State {
         let mut x = [0.0; NX];
         x[ix::X] = pose[0];
@@ -307,18 +403,18 @@ mod tests {
     #[test]
     fn a_goal_seen_alike_from_another_pose_finds_the_template() {
         let mut t = Templates::default();
-        let key = Key::new(false, &state([0.0, 0.0, 0.0], 0.0), [1.5, 0.5, 0.3]).unwrap();
+        let key = key_of(false, &state([0.0, 0.0, 0.0], 0.0), [1.5, 0.5, 0.3]).unwrap();
         t.insert(key, &Solution::default());
         // The same goal relative to a robot moved and turned by 90°.
         let quarter = std::f64::consts::FRAC_PI_2;
-        let moved = Key::new(
+        let moved = key_of(
             true,
             &state([2.0, 1.0, quarter], 0.0),
             [1.5, 2.5, 0.3 + quarter],
         )
         .unwrap();
         assert!(t.nearest(&moved, 1.0).is_none(), "the other problem");
-        let moved = Key::new(
+        let moved = key_of(
             false,
             &state([2.0, 1.0, quarter], 0.0),
             [1.5, 2.5, 0.3 + quarter],
@@ -326,21 +422,21 @@ mod tests {
         .unwrap();
         assert_eq!(t.nearest(&moved, 1.0), Some(0));
         // Another contact angle, or a goal 0.5 m away, is not close.
-        let phi = Key::new(false, &state([0.0, 0.0, 0.0], 0.3), [1.5, 0.5, 0.3]).unwrap();
+        let phi = key_of(false, &state([0.0, 0.0, 0.0], 0.3), [1.5, 0.5, 0.3]).unwrap();
         assert!(t.nearest(&phi, 1.0).is_none());
-        let far = Key::new(false, &state([0.0, 0.0, 0.0], 0.0), [1.5, 1.0, 0.3]).unwrap();
+        let far = key_of(false, &state([0.0, 0.0, 0.0], 0.0), [1.5, 1.0, 0.3]).unwrap();
         assert!(t.nearest(&far, 1.0).is_none());
         // One 0.2 m away is kept beside it; a very near one replaces it.
-        let beside = Key::new(false, &state([0.0, 0.0, 0.0], 0.0), [1.5, 0.7, 0.3]).unwrap();
+        let beside = key_of(false, &state([0.0, 0.0, 0.0], 0.0), [1.5, 0.7, 0.3]).unwrap();
         t.insert(beside, &Solution::default());
         assert_eq!(t.entries.len(), 2);
-        let same = Key::new(false, &state([0.0, 0.0, 0.0], 0.0), [1.52, 0.5, 0.3]).unwrap();
+        let same = key_of(false, &state([0.0, 0.0, 0.0], 0.0), [1.52, 0.5, 0.3]).unwrap();
         t.insert(same, &Solution::default());
         assert_eq!(t.entries.len(), 2);
         // A start in motion neither keeps nor finds templates.
         let mut moving = state([0.0, 0.0, 0.0], 0.0);
         moving[ix::V] = 0.1;
-        assert!(Key::new(false, &moving, [1.5, 0.5, 0.3]).is_none());
+        assert!(key_of(false, &moving, [1.5, 0.5, 0.3]).is_none());
     }
 
     #[test]
@@ -348,7 +444,7 @@ mod tests {
         let mut t = Templates::default();
         let key = |i: usize| {
             let goal = [1.0 + 0.5 * i as f64, 0.0, 0.0];
-            Key::new(false, &state([0.0, 0.0, 0.0], 0.0), goal).unwrap()
+            key_of(false, &state([0.0, 0.0, 0.0], 0.0), goal).unwrap()
         };
         let seeds = CAPACITY - 2;
         for i in 0..seeds {
@@ -366,7 +462,7 @@ mod tests {
         assert!(t.nearest(&key(seeds + 2), 0.01).is_none());
         assert!(t.nearest(&key(0), 0.01).is_some());
         // A template very close to a seed replaces it.
-        let near = Key::new(false, &state([0.0, 0.0, 0.0], 0.0), [1.02, 0.0, 0.0]).unwrap();
+        let near = key_of(false, &state([0.0, 0.0, 0.0], 0.0), [1.02, 0.0, 0.0]).unwrap();
         t.insert(near, &Solution::default());
         assert_eq!(t.entries.iter().filter(|e| e.seeded).count(), seeds - 1);
     }
@@ -376,25 +472,25 @@ mod tests {
         let rest = state([0.0, 0.0, 0.0], 0.0);
         let mut t = Templates::default();
         t.insert(
-            Key::new(true, &rest, [1.5, 0.5, 0.0]).unwrap(),
+            key_of(true, &rest, [1.5, 0.5, 0.0]).unwrap(),
             &Solution::default(),
         );
-        let turned = Key::new(true, &rest, [1.5, 0.5, 2.5]).unwrap();
+        let turned = key_of(true, &rest, [1.5, 0.5, 2.5]).unwrap();
         assert_eq!(t.nearest(&turned, 0.01), Some(0));
         // The terminal cost weighs the heading: there it is part of the key.
         let mut t = Templates::default();
         t.insert(
-            Key::new(false, &rest, [1.5, 0.5, 0.0]).unwrap(),
+            key_of(false, &rest, [1.5, 0.5, 0.0]).unwrap(),
             &Solution::default(),
         );
         assert!(t
-            .nearest(&Key::new(false, &rest, [1.5, 0.5, 2.5]).unwrap(), 1.0)
+            .nearest(&key_of(false, &rest, [1.5, 0.5, 2.5]).unwrap(), 1.0)
             .is_none());
     }
 
     #[test]
     fn the_seeded_goals_cover_the_area_ahead_within_the_template_tolerance() {
-        let goals = seed_goals();
+        let goals = seed_goals(&TemplateTuning::default());
         for i in 0..=50 {
             for j in -40..=40 {
                 let (x, y) = (0.5 + 0.05 * f64::from(i), 0.05 * f64::from(j));
@@ -423,7 +519,7 @@ mod tests {
         // Goals 0.5 m apart along x, ahead of the robot: none replaces another.
         let key = |i: usize| {
             let goal = [1.0 + 0.5 * i as f64, 0.0, 0.0];
-            Key::new(false, &state([0.0, 0.0, 0.0], 0.0), goal).unwrap()
+            key_of(false, &state([0.0, 0.0, 0.0], 0.0), goal).unwrap()
         };
         t.insert(key(0), &solution(0.0));
         assert_eq!(t.counts(), (1, CAPACITY));

@@ -108,7 +108,7 @@ impl Controller {
         tuning.validate()?;
         let options = ipopt_options(&config);
         Ok(Self {
-            solve: Solve::new(&config, &options)?,
+            solve: Solve::new(&config, &options, &tuning)?,
             observer: observe::Observer::new(&config, tuning.delay),
             goals: Goals::new(),
             stall: Stall::default(),
@@ -330,7 +330,7 @@ impl Controller {
         seeder.solve.seeding = true;
         let start: State = [0.0; freepush_model::NX];
         let object = seeder.solve.problem().model().object_pose(&start);
-        for [x, y] in crate::template::seed_goals() {
+        for [x, y] in crate::template::seed_goals(&tuning.templates) {
             seeder.reset();
             seeder.step(&start, [object[0] + x, object[1] + y, 0.0])?;
         }

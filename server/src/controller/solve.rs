@@ -69,7 +69,11 @@ pub(super) struct Solve {
 }
 
 impl Solve {
-    pub(super) fn new(config: &Config, options: &Options) -> Result<Self, ControllerError> {
+    pub(super) fn new(
+        config: &Config,
+        options: &Options,
+        tuning: &ControllerTuning,
+    ) -> Result<Self, ControllerError> {
         let solver = Solver::new(PushProblem::new(config), options)?;
         Ok(Self {
             solver,
@@ -80,7 +84,7 @@ impl Solve {
             restart_cooldown: 0,
             skipped: 0,
             goal: None,
-            templates: Arc::default(),
+            templates: Arc::new(Mutex::new(Templates::with_tuning(tuning.templates))),
             seeding: false,
         })
     }
@@ -203,7 +207,7 @@ impl Solve {
         let tracking = self.problem().is_tracking();
         let key = pose_goal
             .filter(|_| cold)
-            .and_then(|g| Key::new(tracking, &x0, g));
+            .and_then(|g| Key::new(tracking, &x0, g, &tuning.templates));
         let mut templated = false;
         if let Some(source) = &self.warm_source {
             let steps = 1 + std::mem::take(&mut self.skipped);

@@ -18,7 +18,7 @@ fn seeded_templates_start_a_first_step_from_rest_and_keep_its_outcome() {
     let kept = seeded.seed_templates().unwrap();
     // Most of the grid converges without the cold budget; what is not
     // kept is left to the rollouts.
-    let grid = crate::template::seed_goals().len();
+    let grid = crate::template::seed_goals(&seeded.tuning().templates).len();
     assert!(kept * 2 > grid, "kept {kept} of {grid}");
     // A goal between the grid's points, from another pose: the moved
     // template starts the step, and the step's plan moves the box.

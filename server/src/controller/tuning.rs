@@ -28,6 +28,8 @@ pub struct ControllerTuning {
     pub slow_finish: SlowFinishTuning,
     /// The online delay estimator's (`mpc.estimate_delay`).
     pub delay: crate::delay::DelayTuning,
+    /// The cold-start templates' ([`crate::template`]).
+    pub templates: crate::template::TemplateTuning,
 }
 
 impl ControllerTuning {
@@ -41,7 +43,8 @@ impl ControllerTuning {
         self.straight.validate()?;
         self.calm.validate()?;
         self.slow_finish.validate()?;
-        self.delay.validate()
+        self.delay.validate()?;
+        self.templates.validate()
     }
 
     /// Reads a partial JSON object (absent fields keep their defaults) and
