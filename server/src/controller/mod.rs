@@ -123,7 +123,7 @@ impl Controller {
     /// `[x, y, θ]` and return the command to send now.
     pub fn step(&mut self, state: &State, goal: [f64; 3]) -> Result<StepOutput, ControllerError> {
         self.observer.observe_delay(state);
-        let target = self.pose_target(state, goal)?;
+        let target = self.pose_target(state, goal);
         let out = self.plan(state, target)?;
         Ok(self.sent(out))
     }
@@ -160,10 +160,10 @@ impl Controller {
     }
 
     /// The goal stage of a pose-goal step: along its route, or the
-    /// terminal cost; switches the problem to the one it needs.
-    fn pose_target(&mut self, state: &State, goal: [f64; 3]) -> Result<Target, ControllerError> {
+    /// terminal cost (a moved goal or a new route forgets the plan).
+    fn pose_target(&mut self, state: &State, goal: [f64; 3]) -> Target {
         let object = self.solve.problem().model().object_pose(state);
-        let target = if self.config.mpc.route_speed > 0.0 {
+        if self.config.mpc.route_speed > 0.0 {
             if self.goals.route_goal_moved(goal, &self.tuning) {
                 self.forget_solution();
             }
@@ -185,11 +185,11 @@ impl Controller {
                 goal,
                 distance: (goal[0] - object[0]).hypot(goal[1] - object[1]),
             }
-        };
-        Ok(target)
+        }
     }
 
-    /// Observe, reference and solve stages of a step towards `target`.
+    /// Observe, reference and solve stages of a step towards `target` (the
+    /// problem switched to the pose-goal or the tracking one it needs).
     fn plan(&mut self, state: &State, target: Target) -> Result<StepOutput, ControllerError> {
         let tracking = matches!(target, Target::Track(_));
         let mu = self.observer.friction_mu();
