@@ -4,7 +4,8 @@
 //! cold and warm steps checked against a dense eigendecomposition.
 
 use freepush_ipopt::kkt::{self, Outcome, SymmetricTriplets};
-use freepush_server::config::{path, BoxPath, LinearSolver, MpcMode, PathFinish};
+use freepush_server::config::{BoxPath, LinearSolver, MpcMode, PathFinish};
+use freepush_server::controller::{route::route, ControllerTuning};
 use freepush_server::{Config, Controller, HessianStrategy};
 use nalgebra::{DMatrix, DVector, SymmetricEigen};
 use std::sync::Arc;
@@ -117,7 +118,8 @@ fn stable_mode_paths_and_limited_memory_get_the_same_plans() {
     let mut c = Config::default();
     c.mpc.hessian = HessianStrategy::LimitedMemory;
     same_plans_within("limited memory", c, None, 1e-5);
-    let points = path::route([0.0; 3], [1.2, 0.6], 0.6).unwrap();
+    let lead_in = ControllerTuning::default().route.lead_in_margin;
+    let points = route([0.0; 3], [1.2, 0.6], 0.6, lead_in).unwrap();
     let route = Arc::new(BoxPath::new(points, None, 0.2, PathFinish::Stop).unwrap());
     same_plans("path", Config::default(), Some(route));
 }
