@@ -142,7 +142,7 @@ spec:
             preStop:
               exec:
                 command: ["sleep", "5"]
-          # Sizing: see README.md ("Resources") and BENCHMARKS.md. No CPU
+          # Sizing: see docker/k8s/README.md ("Resources") and BENCHMARKS.md. No CPU
           # limit on purpose: CFS throttling would cost solves their deadline.
           resources:
             requests:

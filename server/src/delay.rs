@@ -2,7 +2,7 @@
 //! periods) from the robot velocities it reports against the commands sent.
 //!
 //! The robot's velocity loop reaches a command by the end of the period in
-//! which it is applied (MODEL.md section 5), so the velocity measured with
+//! which it is applied (docs/model.md section 5), so the velocity measured with
 //! observation `k` is the command applied during the period before it:
 //! `c[k-1-L]` for a delay of `L` periods. Over a sliding window the
 //! estimator scores each `L` in `[0, MAX_DELAY_PERIODS]` by the squared

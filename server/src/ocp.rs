@@ -1,5 +1,5 @@
-//! The free-pushing optimal control problem (paper eq. 16, MODEL.md section
-//! 5) transcribed for Ipopt by multiple shooting with RK4, with its exact
+//! The free-pushing optimal control problem (paper eq. 16, docs/model.md
+//! section 5) transcribed for Ipopt by multiple shooting with RK4, with its exact
 //! sparse constraint Jacobian and Lagrangian Hessian.
 //!
 //! Decision vector, interval by interval: `[u⁰, x¹, u¹, x², …, uᴺ⁻¹, xᴺ]`
@@ -19,7 +19,7 @@
 //! own cost).
 //!
 //! A *stable* problem (`mpc.mode = "stable"`, the stable-pushing baseline
-//! of MODEL.md section 7) has the same variables, cost and structure, but
+//! of docs/model.md section 7) has the same variables, cost and structure, but
 //! holds the contact sticking, and adds two linear rows per interval that
 //! bound the robot's path curvature by the contact's friction cone
 //! ([`curvature_band`]): its dynamics `F` are the robot's rows of the
@@ -61,7 +61,7 @@ pub struct Reference {
 
 /// The curvature band `[κ_lo, κ_hi]` (1/m) of a sticking push with the
 /// robot centre `s = depth/2 + radius` behind the box centre and offset
-/// `d` along the face, contact friction `μ_c` (MODEL.md section 7).
+/// `d` along the face, contact friction `μ_c` (docs/model.md section 7).
 ///
 /// Derivation (quasi-static pushing with an ellipsoidal limit surface,
 /// Lynch & Mason 1996; Zhou et al. 2019), in the box frame, pusher square

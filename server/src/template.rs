@@ -10,7 +10,7 @@
 //! a template for the same goal relative to the robot, from the same
 //! contact and velocities, is already optimal, and a near one is a warm
 //! start of a few iterations where a rollout needs a dozen or more
-//! (BENCHMARKS.md section 6).
+//! (docs/decisions/templates.md).
 
 use freepush_ipopt::Solution;
 use freepush_model::state::ix;
@@ -32,8 +32,8 @@ pub struct TemplateTuning {
     /// (default 0.6); and the robot-relative state `[v, ω, φ, d, φ̇, ḋ]` in
     /// SI units (default `[0.1, 0.2, 0.2, 0.06, 0.2, 0.1]`). A template for
     /// a goal 0.39 m away (15° at 1.5 m) still started the physics plant's
-    /// cold step in 4 iterations against 13 from a rollout (BENCHMARKS.md
-    /// section 6).
+    /// cold step in 4 iterations against 13 from a rollout
+    /// (docs/decisions/templates.md).
     pub goal_position_tol: f64,
     pub goal_heading_tol: f64,
     pub state_tol: [f64; 6],
@@ -104,7 +104,7 @@ impl TemplateTuning {
 /// keep and use templates. A goal that changes while the box moves
 /// starts from states too far apart for a template to be a good start:
 /// under `freepush load` such templates cost more deadline misses than
-/// they saved (BENCHMARKS.md section 6).
+/// they saved (docs/decisions/templates.md).
 const REST_RATES: [usize; 4] = [ix::V, ix::OMEGA, ix::PHI_DOT, ix::D_DOT];
 
 /// The robot-relative part of a state, the part a rigid motion keeps.
@@ -197,7 +197,7 @@ pub struct Templates {
     /// allocated and written at the first insert, and a kept template is
     /// copied into one, so that filling the templates over the minutes adds
     /// no memory (a worker's remaining growth comes from elsewhere:
-    /// BENCHMARKS.md section 6).
+    /// docs/decisions/process-workers.md).
     spare: Vec<Solution>,
     enabled: bool,
     tuning: TemplateTuning,

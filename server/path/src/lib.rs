@@ -1,4 +1,4 @@
-//! Box paths (MODEL.md section 7): a polyline of box positions with a
+//! Box paths (docs/model.md section 7): a polyline of box positions with a
 //! desired speed, and the geometry that the controller, the service and
 //! the clients share: arc length, the nearest point (lateral error), the
 //! progress along the path, and the reference shapes of the benchmarks.

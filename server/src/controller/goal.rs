@@ -265,7 +265,7 @@ fn plan_route(
     // turn, a little tighter than the arc that ends on it so that the route
     // ends straight, followed slower where the robot could not turn it at
     // the route's speed; one beside or behind it gets a route that goes
-    // straight on first (BENCHMARKS.md section 4).
+    // straight on first (docs/decisions/routes.md).
     let t = &tuning.tight_turn;
     let tight = t.enabled
         && super::route::inside_turn(start, target, radius)

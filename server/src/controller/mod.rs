@@ -69,14 +69,14 @@ fn ipopt_options(config: &Config) -> Options {
         // MUMPS redoes its analysis on every re-solve; on this small,
         // well-scaled KKT system, skipping the MC64 permutation/scaling and
         // ordering with plain AMD cut the closed-loop benchmark's CPU time by
-        // about a quarter with the same outcomes (BENCHMARKS.md).
+        // about a quarter with the same outcomes
+        // (docs/decisions/mumps-and-ipopt-options.md).
         //
         // Ipopt's defaults refine every solution of the KKT system at least
         // once and until its residual ratio is below 1e-10: two back-solves
         // per iteration here. With `tol` 1e-4 a ratio of 1e-8 is ample, and
         // one back-solve per iteration suffices; refinement still runs when
-        // a solution is worse (BENCHMARKS.md section 6, "One back-solve per
-        // iteration").
+        // a solution is worse (docs/decisions/iteration-budgets.md).
         extra: vec![
             ("mumps_permuting_scaling".into(), OptionValue::Int(0)),
             ("mumps_scaling".into(), OptionValue::Int(0)),

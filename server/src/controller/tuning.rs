@@ -1,7 +1,7 @@
 //! The controller's tuning: every number that shapes how it plans a step
 //! and that is not a user-facing setting of [`crate::config`]. One struct
 //! per rule family, each with its documented default (the measurement
-//! that chose it is in BENCHMARKS.md or `docs/decisions/`) and a range
+//! that chose it is in `docs/decisions/`) and a range
 //! checked by `validate()`.
 //!
 //! These are not part of the public configuration schema (the API, the
@@ -105,7 +105,7 @@ pub struct SolveTuning {
     /// the rolled-out guesses instead of the warm start: the previous
     /// solution and its multipliers belong to the old goal, and from them
     /// Ipopt took 3-5 deadline-cut steps (~100 iterations) to converge,
-    /// against 12-20 iterations from a fresh guess (BENCHMARKS.md). A
+    /// against 12-20 iterations from a fresh guess (docs/decisions/templates.md). A
     /// routed goal that moves this far gets a new route. Default 0.05.
     pub goal_change: f64,
     /// Budget of each solve of [`super::Controller::seed_templates`], ms:
@@ -283,7 +283,7 @@ pub struct RouteTuning {
     /// not loop forever; 0 turns the recovery off. The two other
     /// recoveries measured on the physics plant (a restart round, and
     /// moving the target beyond the goal by the observed offset) did not
-    /// reach more goals (BENCHMARKS.md section 4). Default 2.
+    /// reach more goals (docs/decisions/routes.md). Default 2.
     pub max_reroutes: u32,
     /// How far outside the turning circle, as a fraction of its radius, a
     /// route with a lead-in (for a goal beside or behind the box) puts the
@@ -335,7 +335,7 @@ pub struct TightTurnTuning {
     /// The turn's radius, as a fraction of the radius of the arc that ends
     /// on the goal: `left60_1.0m` then arrives on the physics plant in
     /// 3.3–3.8 times the straight-line time instead of 8.7–10.1 under the
-    /// terminal cost (BENCHMARKS.md section 4). Default 0.8.
+    /// terminal cost (docs/decisions/routes.md). Default 0.8.
     pub radius_fraction: f64,
     /// The turn is followed at most at this fraction of the speed at which
     /// the robot's turn-rate bound just follows it... Default 0.87.
@@ -429,7 +429,7 @@ impl StraightTuning {
 /// `phi_deg`, as measured) needs none, and runs on at the cruise speed
 /// until it is no longer calm; from then on the route keeps its approach.
 /// The straight push then arrives in 5.3 s instead of 6.1 on both plants'
-/// nominal rows (BENCHMARKS.md section 4).
+/// nominal rows (docs/decisions/route-finish.md).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct CalmTuning {
@@ -468,7 +468,7 @@ impl CalmTuning {
 /// it passes the goal. At 0.03 m of tolerance the physics plant's
 /// realistic rows passed 8 of 91 goals 3–4 cm beside without it, each then
 /// looping round on a new route for about 20 s; slowed none did, for
-/// 0.1–0.4 s more on other goals (BENCHMARKS.md section 4).
+/// 0.1–0.4 s more on other goals (docs/decisions/route-finish.md).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct SlowFinishTuning {
