@@ -44,8 +44,10 @@ def stamp():
     commit = subprocess.run(
         ["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True
     ).stdout.strip()
+    # Uncommitted changes to anything but the documents (this report
+    # rewrites BENCHMARKS.md itself) make the figures another build's.
     dirty = subprocess.run(
-        ["git", "status", "--porcelain", "--untracked-files=no"],
+        ["git", "status", "--porcelain", "--untracked-files=no", "--", ".", ":!*.md"],
         cwd=ROOT,
         capture_output=True,
         text=True,
