@@ -292,6 +292,7 @@ def load(args):
 
 
 def soak(args):
+    when = stamp()
     server = Server()
     try:
         time.sleep(2)
@@ -301,7 +302,7 @@ def soak(args):
     finally:
         server.stop()
     return [
-        stamp(),
+        when,
         "",
         f"10 robots for {args.soak_duration:.0f} s on one server "
         f"(`freepush load --sessions 10 --duration {args.soak_duration:.0f}`):",
