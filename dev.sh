@@ -49,6 +49,13 @@ ensure_apt_one() {
   $sudo apt-get update -qq && DEBIAN_FRONTEND=noninteractive $sudo apt-get install -y -qq "$@"
 }
 
+lint() {
+  log "cargo fmt --check"
+  cargo fmt --all -- --check
+  log "cargo clippy"
+  cargo clippy --workspace --all-targets -- -D warnings
+}
+
 build_release() {
   log "building release binaries"
   cargo build --release --workspace --bins
@@ -63,11 +70,7 @@ case "$cmd" in
     exec target/release/freepush demo "$@"
     ;;
   test)
-    ensure_apt; ensure_rust
-    log "cargo fmt --check"
-    cargo fmt --all -- --check
-    log "cargo clippy"
-    cargo clippy --workspace --all-targets -- -D warnings
+    ensure_apt; ensure_rust; lint
     build_release
     log "container image: docker/verify.sh"
     bash docker/verify.sh
@@ -86,11 +89,7 @@ case "$cmd" in
     exit $rc
     ;;
   check)
-    ensure_apt; ensure_rust
-    log "cargo fmt --check"
-    cargo fmt --all -- --check
-    log "cargo clippy"
-    cargo clippy --workspace --all-targets -- -D warnings
+    ensure_apt; ensure_rust; lint
     log "unit tests (release; the end-to-end tests are in ./dev.sh test)"
     cargo test --release --workspace --lib --bins
     ;;
