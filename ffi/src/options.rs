@@ -123,7 +123,9 @@ impl Default for Options {
 }
 
 /// Initial pivot tolerance of [`LinearSolver::Structured`] (Ipopt's `ma27_pivtol`; override
-/// it through [`Options::extra`]).
+/// it through [`Options::extra`]). On KKT matrices recorded from the OCP's steps the worst
+/// relative residual was 1.9e-7 at Ipopt's default 1e-8 and 3.0e-16 at 1e-2
+/// (docs/decisions/kkt-solver.md, "Pivot tolerance").
 pub const STRUCTURED_PIVOT_TOLERANCE: f64 = 1e-2;
 
 /// Options the solver sets itself before each solve, depending on the [`Start`](crate::Start).

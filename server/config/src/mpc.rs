@@ -294,12 +294,7 @@ impl Default for MpcSettings {
 }
 
 /// `value` in `[lo, hi]`, or an error naming `field`.
-pub(crate) fn check_count(
-    field: &str,
-    value: usize,
-    lo: usize,
-    hi: usize,
-) -> Result<(), ParamError> {
+pub fn check_count(field: &str, value: usize, lo: usize, hi: usize) -> Result<(), ParamError> {
     if (lo..=hi).contains(&value) {
         Ok(())
     } else {

@@ -10,6 +10,7 @@
 //! of the fields to change, the rest at their defaults) can vary a rule by
 //! configuration, and switch a family off, rather than by editing code.
 
+use freepush_config::mpc::check_count;
 use freepush_model::params::check_range;
 use freepush_model::ParamError;
 use serde::{Deserialize, Serialize};
@@ -64,18 +65,6 @@ impl ControllerTuning {
 /// measured with).
 pub(super) fn radians(deg: f64) -> f64 {
     deg * std::f64::consts::PI / 180.0
-}
-
-/// A count setting's range.
-fn check_count(field: &str, value: usize, lo: usize, hi: usize) -> Result<(), ParamError> {
-    if (lo..=hi).contains(&value) {
-        Ok(())
-    } else {
-        Err(ParamError::new(
-            field,
-            format!("must be in [{lo}, {hi}], got {value}"),
-        ))
-    }
 }
 
 /// How a step's budget is spent and when a goal counts as moved.
