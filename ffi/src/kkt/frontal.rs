@@ -208,6 +208,7 @@ impl Workspace {
     }
 
     /// Puts variable `v` into a free slot (whose row and column are zero).
+    #[inline(always)]
     fn enter(&mut self, v: u32) {
         let s = match self.free.pop() {
             Some(s) => s as usize,
@@ -226,6 +227,7 @@ impl Workspace {
     }
 
     /// Frees slot `p`, whose row and column have been cleared.
+    #[inline(always)]
     fn release(&mut self, p: usize) {
         let v = self.slot_var[p];
         self.loc[v as usize] = NONE;
@@ -236,6 +238,7 @@ impl Workspace {
         self.live -= 1;
     }
 
+    #[inline(always)]
     fn mark_candidate(&mut self, v: u32) {
         self.candidates.push(v);
         self.slot_candidate[self.loc[v as usize] as usize] = true;
@@ -243,6 +246,7 @@ impl Workspace {
 
     /// One pass over column `p`: its non-zero rows off the diagonal into `rows` (values into
     /// `vals`), and the largest entries.
+    #[inline(always)]
     fn scan(&mut self, p: usize) -> Scan {
         let (cap, used) = (self.cap, self.used);
         let col = &self.front[p * cap..p * cap + used];
@@ -274,6 +278,7 @@ impl Workspace {
 
     /// One pass over columns `p` and `q`: the rows other than `p`, `q` where either is
     /// non-zero into `rows` (values into `vals`, `vals2`), and each column's largest entry there.
+    #[inline(always)]
     fn scan2(&mut self, p: usize, q: usize) -> (f64, f64) {
         let (cap, used) = (self.cap, self.used);
         self.rows.clear();
@@ -293,6 +298,7 @@ impl Workspace {
         (mp, mq)
     }
 
+    #[inline(always)]
     fn push_record(&mut self, kind: i32, v: u32, w: Option<u32>) {
         debug_assert!(v != NONE && w != Some(NONE), "pivot on a free slot");
         self.table.push(self.ints.len() as i32);
@@ -310,6 +316,7 @@ impl Workspace {
     }
 
     /// Eliminates the 1×1 pivot in slot `p`; `rows`/`vals` hold its column (from [`scan`]).
+    #[inline(always)]
     fn pivot1(&mut self, p: usize) {
         let cap = self.cap;
         let dinv = 1.0 / self.at(p, p);
@@ -340,6 +347,7 @@ impl Workspace {
 
     /// Eliminates the 2×2 pivot on slots `p` and `q`; `rows`/`vals`/`vals2` hold their
     /// columns (from [`scan2`]).
+    #[inline(always)]
     fn pivot2(&mut self, p: usize, q: usize) {
         let cap = self.cap;
         let (a, b, c) = (self.at(p, p), self.at(q, p), self.at(q, q));
@@ -394,6 +402,7 @@ impl Workspace {
 
     /// Tries to pivot on fully summed variable `v` by the threshold test: `None` for a delay,
     /// `Err` for a zero column.
+    #[inline(always)]
     fn try_threshold(
         &mut self,
         v: u32,
@@ -438,6 +447,7 @@ impl Workspace {
 
     /// Pivots on the front by Bunch–Kaufman, every variable being fully summed. Returns the
     /// negative eigenvalues added, or `Err` for a zero column.
+    #[inline(always)]
     fn bunch_kaufman(&mut self, s: &PivotSettings) -> Result<usize, ()> {
         let p = (0..self.used)
             .find(|&i| self.slot_var[i] != NONE)
@@ -472,6 +482,25 @@ impl Workspace {
 
     /// Factors the matrix with `values[k]` at the analysed pattern's entry `k`.
     pub fn factor(&mut self, an: &Analysis, values: &[f64], s: &PivotSettings) -> Outcome {
+        // The same loops compiled for AVX2 where the CPU has it: the same operations in the
+        // same order, so the same factor to the bit (`kkt::tests`), in fewer instructions
+        // (docs/decisions/kkt-solver.md, "Vector units").
+        #[cfg(target_arch = "x86_64")]
+        if super::use_avx2() {
+            // SAFETY: the CPU has AVX2, checked just above.
+            return unsafe { self.factor_avx2(an, values, s) };
+        }
+        self.factor_inlined(an, values, s)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    unsafe fn factor_avx2(&mut self, an: &Analysis, values: &[f64], s: &PivotSettings) -> Outcome {
+        self.factor_inlined(an, values, s)
+    }
+
+    #[inline(always)]
+    fn factor_inlined(&mut self, an: &Analysis, values: &[f64], s: &PivotSettings) -> Outcome {
         let n = an.n;
         self.reset(n, an.max_front + 8);
         let mut negatives = 0usize;

@@ -296,3 +296,28 @@ proptest! {
         check(&m, &ipopt_settings(threshold), 1e-9);
     }
 }
+
+#[test]
+fn the_avx2_copy_gives_the_baseline_factor_to_the_bit() {
+    if !super::use_avx2() {
+        eprintln!("this CPU has no AVX2: only the baseline copy exists to test");
+        return;
+    }
+    for seed in 0..10 {
+        for &(dw, dc) in &[(0.0, 0.0), (1.0, 1e-8)] {
+            let m = ocp_kkt(12, 4, 2, dw, dc, seed);
+            let settings = ipopt_settings(1e-4);
+            let wide = factorize(&m, &settings).expect("a valid pattern");
+            let base = super::with_baseline(|| factorize(&m, &settings)).expect("a valid pattern");
+            match (wide, base) {
+                (Some(w), Some(b)) => {
+                    assert_eq!(w.negative_eigenvalues, b.negative_eigenvalues);
+                    assert_eq!(w.ints, b.ints);
+                    assert_eq!(w.reals, b.reals);
+                }
+                (None, None) => {}
+                _ => panic!("one copy found the matrix singular and the other did not"),
+            }
+        }
+    }
+}

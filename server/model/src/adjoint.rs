@@ -11,9 +11,19 @@ use crate::state::{NU, NX};
 use crate::Scalar;
 
 impl Model {
-    /// `f(x, u)` and the products `μᵀ ∂f/∂x`, `μᵀ ∂f/∂u`.
+    crate::simd::dispatch! {
+        /// `f(x, u)` and the products `μᵀ ∂f/∂x`, `μᵀ ∂f/∂u`.
+        pub fn derivative_vjp / derivative_vjp_avx2 = derivative_vjp_inlined<T>(
+            x: &[T; NX],
+            u: &[T; NU],
+            mu: &[T; NX]
+        ) -> ([T; NX], [T; NX], [T; NU])
+    }
+
+    /// [`Model::derivative_vjp`], to be inlined into its vectorised copy ([`crate::simd`]).
     #[allow(clippy::type_complexity)]
-    pub fn derivative_vjp<T: Scalar>(
+    #[inline(always)]
+    fn derivative_vjp_inlined<T: Scalar>(
         &self,
         x: &[T; NX],
         u: &[T; NU],

@@ -50,8 +50,14 @@ impl Model {
         }
     }
 
-    /// State derivative `ẋ = f(x, u)`.
-    pub fn derivative<T: Scalar>(&self, x: &[T; NX], u: &[T; NU]) -> [T; NX] {
+    crate::simd::dispatch! {
+        /// State derivative `ẋ = f(x, u)`.
+        pub fn derivative / derivative_avx2 = derivative_inlined<T>(x: &[T; NX], u: &[T; NU]) -> [T; NX]
+    }
+
+    /// [`Model::derivative`], to be inlined into its vectorised copy ([`crate::simd`]).
+    #[inline(always)]
+    fn derivative_inlined<T: Scalar>(&self, x: &[T; NX], u: &[T; NU]) -> [T; NX] {
         let k = self.kinematics(x, u);
         let (qdd, _) = self.solve_contact(&k);
         let (sin_th, cos_th) = x[2].sin_cos();
@@ -118,6 +124,7 @@ impl Model {
 
     /// Velocities, accelerations without `q̈`, and the contact Jacobian columns
     /// that every quantity of the contact model needs.
+    #[inline(always)]
     fn kinematics<T: Scalar>(&self, x: &[T; NX], u: &[T; NU]) -> Kinematics<T> {
         let (th, v, w, phi, d, phid, dd) = (x[2], x[3], x[4], x[5], x[6], x[7], x[8]);
         let (a, xi) = (u[0], u[1]);
@@ -163,6 +170,7 @@ impl Model {
     }
 
     /// Ground friction wrench `[f_x, f_y, τ]` on the object (docs/model.md section 3).
+    #[inline(always)]
     fn friction<T: Scalar>(&self, k: &Kinematics<T>) -> [T; 3] {
         let hw = self.object.depth / 2.0;
         let hl = self.object.width / 2.0;
@@ -195,6 +203,7 @@ impl Model {
 
     /// Solves `(J_qᵀ M J_q) q̈ = J_qᵀ (w_g + w_c - M b)`, `w_c` the contact
     /// friction's wrench; returns `q̈` and the ground friction wrench.
+    #[inline(always)]
     fn solve_contact<T: Scalar>(&self, k: &Kinematics<T>) -> ([T; 2], [T; 3]) {
         let m = self.object.mass;
         let i = self.inertia;

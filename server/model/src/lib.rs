@@ -14,6 +14,7 @@ pub mod integrate;
 pub mod params;
 pub mod scalar;
 pub mod sens;
+pub mod simd;
 pub mod state;
 
 pub use contact::{ContactEstimate, Observation};

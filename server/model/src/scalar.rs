@@ -37,6 +37,8 @@ pub trait Scalar:
     fn tanh(self) -> Self;
     fn sqrt(self) -> Self;
     fn recip(self) -> Self;
+    /// Whether code over this type gains from wider vector units ([`crate::simd`]).
+    const WIDE: bool = false;
 }
 
 impl Scalar for f64 {
@@ -206,6 +208,7 @@ impl<const N: usize> SubAssign for Dual<N> {
 }
 
 impl<const N: usize> Scalar for Dual<N> {
+    const WIDE: bool = true;
     #[inline(always)]
     fn sin_cos(self) -> (Self, Self) {
         let (s, c) = self.re.sin_cos();

@@ -297,6 +297,34 @@ fn a_taped_step_gives_the_same_jacobian_and_hessian_to_the_bit() {
 }
 
 #[test]
+fn the_avx2_copies_give_the_baseline_s_numbers_to_the_bit() {
+    if !crate::simd::use_avx2() {
+        eprintln!("this CPU has no AVX2: only the baseline copies exist to test");
+        return;
+    }
+    let mut rng = SmallRng::seed_from_u64(44);
+    for model in models() {
+        for _ in 0..50 {
+            let (x, u) = random_state(&mut rng);
+            let lambda: [f64; NX] = std::array::from_fn(|_| rng.random_range(-1.0..1.0));
+            let wide = (
+                model.step_jacobian(&x, &u, 0.1, 2),
+                model.step_hessian(&x, &u, 0.1, 2, &lambda),
+            );
+            let base = crate::simd::with_baseline(|| {
+                (
+                    model.step_jacobian(&x, &u, 0.1, 2),
+                    model.step_hessian(&x, &u, 0.1, 2, &lambda),
+                )
+            });
+            assert_eq!(wide.0.value, base.0.value);
+            assert_eq!(wide.0.jac, base.0.jac);
+            assert_eq!(wide.1, base.1);
+        }
+    }
+}
+
+#[test]
 fn push_force_derivatives_match_finite_differences() {
     let mut rng = SmallRng::seed_from_u64(17);
     for model in models() {
