@@ -1,8 +1,9 @@
 //! Start-up calibration of admission control's prior: before the server
 //! takes requests, each worker runs a short closed loop of the default
-//! configuration on the model plant, and the mean of its warm steps' time
-//! per horizon interval becomes the server's measured step cost
-//! ([`Pool::interval_cost_ms`]), which prices the sessions not yet measured
+//! configuration on the model plant, one linear solver each, and the mean
+//! of its warm steps' time per horizon interval becomes the server's
+//! measured step cost for that solver ([`Pool::interval_costs`]), which
+//! prices the sessions not yet measured
 //! ([`super::capacity::prior_demand`]). The mean, not the median: a
 //! session's demand is its step rate times its *mean* step time, and the
 //! measured cost that follows the calibration is a running mean too.
@@ -32,6 +33,7 @@ use super::pool::Pool;
 use super::protocol::{self as wire, request, response};
 use crate::sim::Scenario;
 use crate::Config;
+use freepush_config::LinearSolver;
 
 /// Steps of each worker's closed loop: a cold start, then warm steps.
 pub const STEPS: usize = 25;
@@ -39,45 +41,87 @@ pub const STEPS: usize = 25;
 /// Session ids of the calibration, one per worker, far from the service's.
 const SESSION_BASE: u64 = u64::MAX - 1024;
 
+/// The linear solvers priced, in the order workers take them.
+const SOLVERS: [LinearSolver; 2] = [LinearSolver::Mumps, LinearSolver::Structured];
+
 /// Runs the calibration on every worker at once and sets the pool's step
-/// cost from it; the measured cost per interval, ms, or `None` when no
-/// worker answered (the server then starts on the fixed guess).
+/// cost of each linear solver from it: worker `i` measures solver `i mod 2`
+/// (a single worker both, one after the other), so with two workers or
+/// more the start-up takes no longer than for one solver. Returns the
+/// measured cost per interval, ms, of the default configuration's solver,
+/// or `None` when no worker answered for it (the server then starts on the
+/// fixed guess).
 pub async fn calibrate(pool: &Arc<Pool>) -> Option<f64> {
     let started = Instant::now();
     let tasks: Vec<_> = (0..pool.len())
         .map(|index| {
             let pool = pool.clone();
-            tokio::spawn(async move { run(&pool, index).await })
+            let solvers: Vec<LinearSolver> = if pool.len() == 1 {
+                SOLVERS.to_vec()
+            } else {
+                vec![SOLVERS[index % SOLVERS.len()]]
+            };
+            tokio::spawn(async move {
+                let mut measured = Vec::new();
+                for solver in solvers {
+                    measured.push((solver, run(&pool, index, solver).await));
+                }
+                measured
+            })
         })
         .collect();
-    let mut per_interval = Vec::new();
+    let mut per_interval: Vec<(LinearSolver, Vec<f64>)> =
+        SOLVERS.iter().map(|&s| (s, Vec::new())).collect();
     for (index, task) in tasks.into_iter().enumerate() {
         match task.await {
-            Ok(Ok(times)) => per_interval.extend(times),
-            Ok(Err(e)) => tracing::warn!(worker = index, error = %e, "calibration failed"),
+            Ok(runs) => {
+                for (solver, result) in runs {
+                    match result {
+                        Ok(times) => {
+                            if let Some((_, all)) =
+                                per_interval.iter_mut().find(|(s, _)| *s == solver)
+                            {
+                                all.extend(times);
+                            }
+                        }
+                        Err(e) => {
+                            tracing::warn!(worker = index, ?solver, error = %e, "calibration failed")
+                        }
+                    }
+                }
+            }
             Err(e) => tracing::warn!(worker = index, error = %e, "calibration task failed"),
         }
     }
-    if per_interval.is_empty() {
-        return None;
+    let mut default_cost = None;
+    for (solver, mut times) in per_interval {
+        if times.is_empty() {
+            continue;
+        }
+        times.sort_by(f64::total_cmp);
+        let median = times[times.len() / 2];
+        let mean = times.iter().sum::<f64>() / times.len() as f64;
+        pool.set_interval_cost_ms(solver, mean);
+        if solver == LinearSolver::default() {
+            default_cost = Some(mean);
+        }
+        tracing::info!(
+            ?solver,
+            step_ms_per_interval = mean,
+            median_ms_per_interval = median,
+            warm_steps = times.len(),
+            took_ms = started.elapsed().as_secs_f64() * 1e3,
+            "calibrated the admission prior"
+        );
     }
-    per_interval.sort_by(f64::total_cmp);
-    let median = per_interval[per_interval.len() / 2];
-    let mean = per_interval.iter().sum::<f64>() / per_interval.len() as f64;
-    pool.set_interval_cost_ms(mean);
-    tracing::info!(
-        step_ms_per_interval = mean,
-        median_ms_per_interval = median,
-        warm_steps = per_interval.len(),
-        took_ms = started.elapsed().as_secs_f64() * 1e3,
-        "calibrated the admission prior"
-    );
-    Some(mean)
+    default_cost
 }
 
-/// One worker's closed loop: each warm step's time per interval, ms.
-async fn run(pool: &Arc<Pool>, index: usize) -> Result<Vec<f64>, String> {
-    let config = Config::default();
+/// One worker's closed loop of the default configuration with `solver`:
+/// each warm step's time per interval, ms.
+async fn run(pool: &Arc<Pool>, index: usize, solver: LinearSolver) -> Result<Vec<f64>, String> {
+    let mut config = Config::default();
+    config.mpc.linear_solver = solver;
     let model = config.model();
     let horizon = config.mpc.horizon as f64;
     let budget = Duration::from_secs_f64(config.mpc.deadline_ms / 1e3);

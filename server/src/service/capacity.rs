@@ -12,6 +12,8 @@
 //! alone on a worker, a session waits for nobody.
 
 use std::collections::VecDeque;
+
+use freepush_config::LinearSolver;
 use std::time::{Duration, Instant};
 
 /// The window utilisation and demand are measured over.
@@ -110,24 +112,27 @@ pub struct SessionLoad {
     pub horizon: u32,
     /// Its sampling time, s (the step period assumed until measured).
     dt_s: f64,
+    /// Its linear solver: what its steps cost per interval until measured.
+    pub solver: LinearSolver,
     steps: u64,
     busy: BusyWindow,
 }
 
 impl SessionLoad {
-    pub fn new(opened: Instant, horizon: u32, dt_s: f64) -> Self {
+    pub fn new(opened: Instant, horizon: u32, dt_s: f64, solver: LinearSolver) -> Self {
         Self {
             opened,
             horizon,
             dt_s,
+            solver,
             steps: 0,
             busy: BusyWindow::default(),
         }
     }
 
-    /// Its demand until measured ([`prior_demand`]).
-    pub fn prior(&self, interval_cost_ms: Option<f64>) -> f64 {
-        prior_demand(self.horizon, self.dt_s, interval_cost_ms)
+    /// Its demand until measured ([`prior_demand`], at its solver's cost).
+    pub fn prior(&self, costs: IntervalCosts) -> f64 {
+        prior_demand(self.horizon, self.dt_s, costs.get(self.solver))
     }
 
     /// The worker worked for this session from `start` to `end`; `step`:
@@ -153,17 +158,57 @@ impl SessionLoad {
     /// time), else its prior by the server's mean step time per interval
     /// now, `interval_cost_ms`. `running`: when its request running now
     /// started.
-    pub fn demand(
-        &self,
-        now: Instant,
-        running: Option<Instant>,
-        interval_cost_ms: Option<f64>,
-    ) -> f64 {
+    pub fn demand(&self, now: Instant, running: Option<Instant>, costs: IntervalCosts) -> f64 {
         if self.measured(now) {
             self.busy.share_since(now, running, Some(self.opened))
         } else {
-            self.prior(interval_cost_ms)
+            self.prior(costs)
         }
+    }
+}
+
+/// The server's mean warm step time per horizon interval, ms, for each
+/// linear solver (`mpc.linear_solver`): the start-up calibration's, moved on
+/// by the sessions' warm steps. A step with `"structured"` costs about half
+/// one with MUMPS (docs/decisions/kkt-solver.md), so one price for both
+/// would admit half the robots a structured fleet fits, or overbook a
+/// MUMPS one.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct IntervalCosts {
+    mumps: Option<f64>,
+    structured: Option<f64>,
+}
+
+/// Weight of the newest step in [`IntervalCosts::observe`].
+pub const INTERVAL_COST_WEIGHT: f64 = 0.02;
+
+impl IntervalCosts {
+    /// The cost for `solver`; for `"structured"` before it was measured,
+    /// MUMPS's (the dearer one: a safe bound).
+    pub fn get(&self, solver: LinearSolver) -> Option<f64> {
+        match solver {
+            LinearSolver::Mumps => self.mumps,
+            LinearSolver::Structured => self.structured.or(self.mumps),
+        }
+    }
+
+    fn slot(&mut self, solver: LinearSolver) -> &mut Option<f64> {
+        match solver {
+            LinearSolver::Mumps => &mut self.mumps,
+            LinearSolver::Structured => &mut self.structured,
+        }
+    }
+
+    /// Sets the cost for `solver` (what the calibration measured).
+    pub fn set(&mut self, solver: LinearSolver, ms: f64) {
+        *self.slot(solver) = Some(ms);
+    }
+
+    /// A warm step of a `solver` session took `ms` per interval: an
+    /// exponentially weighted mean ([`INTERVAL_COST_WEIGHT`]).
+    pub fn observe(&mut self, solver: LinearSolver, ms: f64) {
+        let c = self.slot(solver);
+        *c = Some(c.map_or(ms, |old| old + INTERVAL_COST_WEIGHT * (ms - old)));
     }
 }
 
@@ -293,8 +338,9 @@ mod tests {
     #[test]
     fn a_session_is_its_prior_until_measured_then_rate_times_step_time() {
         let t0 = Instant::now();
-        let mut s = SessionLoad::new(t0, 50, 0.1);
+        let mut s = SessionLoad::new(t0, 50, 0.1, LinearSolver::Mumps);
         let prior = prior_demand(50, 0.1, Some(0.1));
+        let cost = mumps_at(0.1);
         s.worked(t0, t0 + ms(3), false); // its Open
                                          // 10 Hz, 8 ms a step, for 6 s.
         let mut now = t0;
@@ -305,25 +351,56 @@ mod tests {
             if k == 15 {
                 // Enough steps, not long enough: the prior.
                 assert!(!s.measured(now));
-                assert_eq!(s.demand(now, None, Some(0.1)), prior);
+                assert_eq!(s.demand(now, None, cost), prior);
             }
             if k == 25 {
                 // Measured since it opened (2.6 s: 26 steps and its Open).
                 assert!(s.measured(now));
-                let d = s.demand(now, None, Some(0.1));
+                let d = s.demand(now, None, cost);
                 let expected = (26.0 * 8.0 + 3.0) / 2558.0;
                 assert!((d - expected).abs() < 1e-9, "{d} vs {expected}");
             }
         }
         assert!(s.measured(now));
-        let d = s.demand(now, None, Some(0.1));
+        let d = s.demand(now, None, cost);
         assert!((d - 0.08).abs() < 0.002, "{d}");
         // An idle session that has never stepped keeps its prior, by the
         // server's mean step time of the moment.
-        let idle = SessionLoad::new(t0, 50, 0.1);
+        let idle = SessionLoad::new(t0, 50, 0.1, LinearSolver::Mumps);
         let later = t0 + Duration::from_secs(60);
-        assert_eq!(idle.demand(later, None, Some(0.1)), prior);
-        assert_eq!(idle.demand(later, None, None), prior_demand(50, 0.1, None));
+        assert_eq!(idle.demand(later, None, cost), prior);
+        assert_eq!(
+            idle.demand(later, None, IntervalCosts::default()),
+            prior_demand(50, 0.1, None)
+        );
+    }
+
+    fn mumps_at(ms: f64) -> IntervalCosts {
+        let mut c = IntervalCosts::default();
+        c.set(LinearSolver::Mumps, ms);
+        c
+    }
+
+    #[test]
+    fn a_session_is_priced_by_its_own_solver_s_cost() {
+        let t0 = Instant::now();
+        let mumps = SessionLoad::new(t0, 50, 0.1, LinearSolver::Mumps);
+        let structured = SessionLoad::new(t0, 50, 0.1, LinearSolver::Structured);
+        // Before the structured solver was measured it costs what MUMPS does.
+        let mut costs = mumps_at(0.08);
+        assert_eq!(structured.prior(costs), mumps.prior(costs));
+        costs.set(LinearSolver::Structured, 0.04);
+        assert!((structured.prior(costs) - mumps.prior(costs) / 2.0).abs() < 1e-12);
+        // Each solver's steps move its own mean only.
+        costs.observe(LinearSolver::Structured, 0.14);
+        assert_eq!(costs.get(LinearSolver::Mumps), Some(0.08));
+        let moved = 0.04 + INTERVAL_COST_WEIGHT * 0.1;
+        assert!((costs.get(LinearSolver::Structured).unwrap() - moved).abs() < 1e-12);
+        // The first step of a solver never seen sets its mean.
+        let mut fresh = IntervalCosts::default();
+        fresh.observe(LinearSolver::Mumps, 0.3);
+        assert_eq!(fresh.get(LinearSolver::Mumps), Some(0.3));
+        assert_eq!(fresh.get(LinearSolver::Structured), Some(0.3));
     }
 
     #[test]

@@ -34,7 +34,9 @@ use tokio::io::AsyncWriteExt;
 use tokio::process::{Child, Command};
 use tokio::sync::{mpsc, oneshot, watch};
 
-use super::capacity::{self, BusyWindow, Refusal, SessionLoad, WorkerLoad};
+use freepush_config::LinearSolver;
+
+use super::capacity::{self, BusyWindow, IntervalCosts, Refusal, SessionLoad, WorkerLoad};
 use super::protocol::{self as wire, request, response};
 use super::stats::Stats;
 use super::worker::{WORKER_INDEX_ENV, WORKER_SEED_ENV};
@@ -107,7 +109,7 @@ impl Slot {
 
     /// This worker as admission sees it at `now`; `held`: whether a
     /// one-shot request may hold it for more than `hold_ms` from now.
-    fn admission_load(&self, now: Instant, hold_ms: f64, cost: Option<f64>) -> WorkerLoad {
+    fn admission_load(&self, now: Instant, hold_ms: f64, cost: IntervalCosts) -> WorkerLoad {
         let alive = lock(&self.live).is_some();
         let q = lock(&self.queue);
         WorkerLoad {
@@ -231,7 +233,7 @@ impl Queue {
 
     /// The demand of session `s` pinned here, if it is; `cost`: the
     /// server's mean step time per interval, ms (for the priors).
-    fn session_demand(&self, s: u64, now: Instant, cost: Option<f64>) -> Option<(f64, bool)> {
+    fn session_demand(&self, s: u64, now: Instant, cost: IntervalCosts) -> Option<(f64, bool)> {
         let f = self.sessions.get(&s)?;
         let running = self
             .running
@@ -242,7 +244,7 @@ impl Queue {
     }
 
     /// The sessions' demand here, summed.
-    fn demand(&self, now: Instant, cost: Option<f64>) -> f64 {
+    fn demand(&self, now: Instant, cost: IntervalCosts) -> f64 {
         self.sessions
             .keys()
             .filter_map(|&s| self.session_demand(s, now, cost))
@@ -354,9 +356,9 @@ impl Queue {
 
     /// The answer to request `id` arrived at `now`: `None` when it was not
     /// the running one, else, for a session's warm step (after its first
-    /// [`capacity::WARM_AFTER_STEPS`]), the time it took per horizon
-    /// interval, ms.
-    fn finished(&mut self, id: u64, now: Instant) -> Option<Option<f64>> {
+    /// [`capacity::WARM_AFTER_STEPS`]), its linear solver and the time it
+    /// took per horizon interval, ms.
+    fn finished(&mut self, id: u64, now: Instant) -> Option<Option<(LinearSolver, f64)>> {
         match self.running.take() {
             Some(r) if r.id == id => {
                 self.busy.record(r.since, now);
@@ -370,8 +372,8 @@ impl Queue {
                         }
                         if r.step && f.load.steps() > capacity::WARM_AFTER_STEPS {
                             let took = now.saturating_duration_since(r.since);
-                            per_interval =
-                                Some(took.as_secs_f64() * 1e3 / f64::from(f.load.horizon.max(1)));
+                            let ms = took.as_secs_f64() * 1e3 / f64::from(f.load.horizon.max(1));
+                            per_interval = Some((f.load.solver, ms));
                         }
                     }
                 }
@@ -473,13 +475,10 @@ pub struct Pool {
     /// Held while a session is placed, so that two arriving at once are
     /// admitted against each other's demand.
     placing: Mutex<()>,
-    /// Mean step time per horizon interval, ms, over the recent steps of
-    /// all sessions (exponentially weighted); `None` before the first.
-    interval_cost_ms: Mutex<Option<f64>>,
+    /// Mean step time per horizon interval, ms, per linear solver, over
+    /// the recent steps of all sessions (exponentially weighted).
+    interval_costs: Mutex<IntervalCosts>,
 }
-
-/// Weight of the newest step in [`Pool::interval_cost_ms`].
-const INTERVAL_COST_WEIGHT: f64 = 0.02;
 
 /// One worker's load, for `GetStats` and `/metrics`.
 #[derive(Debug, Clone)]
@@ -548,15 +547,22 @@ impl Drop for Pin {
 }
 
 /// The load a session of `config` puts on a worker, opened at `now`: its
-/// horizon and period, the defaults where the configuration leaves them.
+/// horizon, period and linear solver, the defaults where the configuration
+/// leaves them.
 fn session_load(config: &freepush_proto::v1::Config, now: Instant) -> SessionLoad {
     let defaults = freepush_config::MpcSettings::default();
     let mpc = config.mpc.as_ref();
+    let solver = match mpc.map(|m| freepush_proto::v1::LinearSolver::try_from(m.linear_solver)) {
+        Some(Ok(freepush_proto::v1::LinearSolver::Structured)) => LinearSolver::Structured,
+        Some(Ok(freepush_proto::v1::LinearSolver::Mumps)) => LinearSolver::Mumps,
+        _ => defaults.linear_solver,
+    };
     SessionLoad::new(
         now,
         mpc.and_then(|m| m.horizon)
             .unwrap_or(defaults.horizon as u32),
         mpc.and_then(|m| m.dt).unwrap_or(defaults.dt),
+        solver,
     )
 }
 
@@ -599,7 +605,7 @@ impl Pool {
             stats,
             target_utilisation,
             placing: Mutex::new(()),
-            interval_cost_ms: Mutex::new(None),
+            interval_costs: Mutex::new(IntervalCosts::default()),
         });
         if raise_front_priority() {
             tracing::debug!(
@@ -643,7 +649,7 @@ impl Pool {
     /// Each worker's utilisation and its sessions' demand now.
     pub fn snapshot(&self) -> Vec<WorkerSnapshot> {
         let now = Instant::now();
-        let cost = self.interval_cost_ms();
+        let cost = self.interval_costs();
         self.slots
             .iter()
             .map(|s| {
@@ -665,14 +671,15 @@ impl Pool {
             .collect()
     }
 
-    /// Mean step time per horizon interval of the recent steps, ms.
+    /// Mean step time per horizon interval of the recent steps of the
+    /// default configuration's linear solver, ms.
     pub fn interval_cost_ms(&self) -> Option<f64> {
-        *lock(&self.interval_cost_ms)
+        self.interval_costs().get(LinearSolver::default())
     }
 
-    fn observe_interval_cost(&self, ms: f64) {
-        let mut c = lock(&self.interval_cost_ms);
-        *c = Some(c.map_or(ms, |old| old + INTERVAL_COST_WEIGHT * (ms - old)));
+    /// Mean step time per horizon interval of the recent steps, per linear solver.
+    pub fn interval_costs(&self) -> IntervalCosts {
+        *lock(&self.interval_costs)
     }
 
     /// Opens a session, if admitted ([`capacity::admit`]: it must fit
@@ -691,7 +698,7 @@ impl Pool {
         let slot = {
             let _placing = lock(&self.placing);
             let now = Instant::now();
-            let cost = self.interval_cost_ms();
+            let cost = self.interval_costs();
             let load = session_load(&config, now);
             let loads: Vec<WorkerLoad> = self
                 .slots
@@ -722,10 +729,10 @@ impl Pool {
         self.pin(slot, session, config, None).await
     }
 
-    /// Sets the mean step time per horizon interval, ms (what the start-up
-    /// calibration measured; later steps move it on).
-    pub(super) fn set_interval_cost_ms(&self, ms: f64) {
-        *lock(&self.interval_cost_ms) = Some(ms);
+    /// Sets the mean step time per horizon interval of `solver`, ms (what
+    /// the start-up calibration measured; later steps move it on).
+    pub(super) fn set_interval_cost_ms(&self, solver: LinearSolver, ms: f64) {
+        lock(&self.interval_costs).set(solver, ms);
     }
 
     /// Pins `session`, already booked on `slot`'s queue, and opens its
@@ -1109,8 +1116,8 @@ async fn supervise(
                         }
                         let done = lock(&reader_slot.queue).finished(resp.id, Instant::now());
                         if let Some(per_interval) = done {
-                            if let Some(ms) = per_interval {
-                                reader_pool.observe_interval_cost(ms);
+                            if let Some((solver, ms)) = per_interval {
+                                lock(&reader_pool.interval_costs).observe(solver, ms);
                             }
                             reader_pool.pump(&reader_slot);
                         }
@@ -1218,7 +1225,7 @@ mod tests {
     use super::*;
 
     fn load() -> SessionLoad {
-        SessionLoad::new(Instant::now(), 50, 0.1)
+        SessionLoad::new(Instant::now(), 50, 0.1, LinearSolver::Mumps)
     }
 
     fn step(session: u64) -> request::Body {
@@ -1483,18 +1490,20 @@ mod tests {
         // Over the whole window, although the worker is younger.
         assert!((busy - (30.0 * 5.0 + 20.0) / 5000.0).abs() < 1e-3, "{busy}");
         // The session's over its 3.02 s so far: rate x step time.
-        let (d1, measured) = sim.q.session_demand(1, now, Some(0.1)).unwrap();
+        let mut cost = IntervalCosts::default();
+        cost.set(LinearSolver::Mumps, 0.1);
+        let (d1, measured) = sim.q.session_demand(1, now, cost).unwrap();
         assert!(measured);
         assert!((d1 - 150.0 / 3020.0).abs() < 1e-3, "{d1}");
         // The idle one counts its prior, by the server's cost of the moment.
-        let (d2, measured) = sim.q.session_demand(2, now, Some(0.1)).unwrap();
+        let (d2, measured) = sim.q.session_demand(2, now, cost).unwrap();
         assert!(!measured);
         assert_eq!(d2, capacity::prior_demand(50, 0.1, Some(0.1)));
-        assert!((sim.q.demand(now, Some(0.1)) - d1 - d2).abs() < 1e-12);
+        assert!((sim.q.demand(now, cost) - d1 - d2).abs() < 1e-12);
         assert!(now.duration_since(opened) < capacity::WINDOW);
         // Closed: its demand leaves the worker's.
         sim.q.close(1);
-        assert_eq!(sim.q.demand(now, Some(0.1)), d2);
+        assert_eq!(sim.q.demand(now, cost), d2);
     }
 
     #[test]
