@@ -495,12 +495,23 @@ impl Workspace {
 
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2")]
-    unsafe fn factor_avx2(&mut self, an: &Analysis, values: &[f64], s: &PivotSettings) -> Outcome {
+    pub(super) unsafe fn factor_avx2(
+        &mut self,
+        an: &Analysis,
+        values: &[f64],
+        s: &PivotSettings,
+    ) -> Outcome {
         self.factor_inlined(an, values, s)
     }
 
+    /// [`Workspace::factor`], to be inlined into its AVX2 copy; the baseline copy.
     #[inline(always)]
-    fn factor_inlined(&mut self, an: &Analysis, values: &[f64], s: &PivotSettings) -> Outcome {
+    pub(super) fn factor_inlined(
+        &mut self,
+        an: &Analysis,
+        values: &[f64],
+        s: &PivotSettings,
+    ) -> Outcome {
         let n = an.n;
         self.reset(n, an.max_front + 8);
         let mut negatives = 0usize;

@@ -28,43 +28,17 @@ use std::sync::{Mutex, MutexGuard, Once};
 use analysis::Analysis;
 use frontal::Workspace;
 
-/// Whether the factorisation runs its AVX2 copy: the CPU has AVX2 (and a test has not asked
-/// for the baseline copy).
+/// Whether the factorisation runs its AVX2 copy: the CPU has AVX2.
 #[inline(always)]
 fn use_avx2() -> bool {
     #[cfg(target_arch = "x86_64")]
     {
-        std::arch::is_x86_feature_detected!("avx2") && !baseline_forced()
+        std::arch::is_x86_feature_detected!("avx2")
     }
     #[cfg(not(target_arch = "x86_64"))]
     {
         false
     }
-}
-
-#[cfg(test)]
-thread_local! {
-    static BASELINE: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
-}
-
-#[cfg(test)]
-fn baseline_forced() -> bool {
-    BASELINE.with(|b| b.get())
-}
-
-#[cfg(not(test))]
-#[inline(always)]
-fn baseline_forced() -> bool {
-    false
-}
-
-/// Runs `f` with the baseline copy of the factorisation (tests only).
-#[cfg(test)]
-fn with_baseline<R>(f: impl FnOnce() -> R) -> R {
-    BASELINE.with(|b| b.set(true));
-    let r = f();
-    BASELINE.with(|b| b.set(false));
-    r
 }
 
 /// Patterns whose analysis is kept (least recently used dropped first). A solver worker serves

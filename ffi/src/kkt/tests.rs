@@ -299,25 +299,23 @@ proptest! {
 
 #[test]
 fn the_avx2_copy_gives_the_baseline_factor_to_the_bit() {
-    if !super::use_avx2() {
+    if !use_avx2() {
         eprintln!("this CPU has no AVX2: only the baseline copy exists to test");
         return;
     }
+    let one_based = |v: &[usize]| -> Vec<i32> { v.iter().map(|&i| i as i32 + 1).collect() };
     for seed in 0..10 {
         for &(dw, dc) in &[(0.0, 0.0), (1.0, 1e-8)] {
             let m = ocp_kkt(12, 4, 2, dw, dc, seed);
             let settings = ipopt_settings(1e-4);
-            let wide = factorize(&m, &settings).expect("a valid pattern");
-            let base = super::with_baseline(|| factorize(&m, &settings)).expect("a valid pattern");
-            match (wide, base) {
-                (Some(w), Some(b)) => {
-                    assert_eq!(w.negative_eigenvalues, b.negative_eigenvalues);
-                    assert_eq!(w.ints, b.ints);
-                    assert_eq!(w.reals, b.reals);
-                }
-                (None, None) => {}
-                _ => panic!("one copy found the matrix singular and the other did not"),
-            }
+            let an = Analysis::new(m.n, &one_based(&m.rows), &one_based(&m.cols)).unwrap();
+            let (mut base, mut wide) = (Workspace::new(), Workspace::new());
+            let b = base.factor_inlined(&an, &m.values, &settings);
+            // SAFETY: the CPU has AVX2 (checked above).
+            let w = unsafe { wide.factor_avx2(&an, &m.values, &settings) };
+            assert_eq!(w, b);
+            assert_eq!(wide.ints, base.ints);
+            assert_eq!(wide.reals, base.reals);
         }
     }
 }
