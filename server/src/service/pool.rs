@@ -18,7 +18,10 @@
 //! Plan) are dropped before they are sent. On a worker shared by sessions,
 //! a Plan and a busy session's step may hold it for at most half the
 //! tightest step budget of the other sessions there ([`Queue::slice_ms`]):
-//! a step that arrives while it runs still has half its budget. Plans
+//! a step that arrives while it runs still has half its budget, and a
+//! robot's step that arrives stops such sliced work at its solver's next
+//! iteration ([`Queue::preempted_by`]), which matters when another process
+//! shares the cores and iterations grow longer than the slice. Plans
 //! prefer a worker without sessions, where they keep their whole budget,
 //! and new sessions avoid a worker a Plan holds.
 
@@ -154,6 +157,9 @@ struct Running {
     since: Instant,
     /// Its budget, for one-shot work (when it ends at the latest).
     budget: Option<Duration>,
+    /// Whether it was cut to a slice ([`Queue::slice_ms`]): work that may
+    /// be stopped early for a robot's step ([`Queue::preempted_by`]).
+    sliced: bool,
 }
 
 /// A session whose next step follows the answer to its last one within
@@ -197,10 +203,12 @@ impl Flow {
 /// 3. steps of sessions that keep the worker busy ([`BUSY_GAP`]): a
 ///    client that floods its stream gets what the others leave.
 ///
-/// A solve cannot be interrupted, so on a worker shared by sessions the
-/// work that could delay a neighbour past its budget is cut to a slice
-/// ([`Queue::slice_ms`]): every Plan, and the steps of busy sessions. A
-/// session's first step (a cold start, the longest kind) is not cut.
+/// On a worker shared by sessions the work that could delay a neighbour
+/// past its budget is cut to a slice ([`Queue::slice_ms`]): every Plan,
+/// and the steps of busy sessions. A session's first step (a cold start,
+/// the longest kind) is not cut. A robot's step that arrives while such
+/// work or a first step runs stops it at the solver's next iteration
+/// ([`Queue::preempted_by`]).
 #[derive(Default)]
 struct Queue {
     waiting: Vec<Job>,
@@ -336,14 +344,52 @@ impl Queue {
     /// Request `id` of `lane` (from [`Queue::next`]; `step`: a session's
     /// step) was written to the worker at `now`; `budget`: how long it may
     /// take, if known.
-    fn started(&mut self, id: u64, lane: Lane, step: bool, budget: Option<Duration>, now: Instant) {
+    fn started(
+        &mut self,
+        id: u64,
+        lane: Lane,
+        step: bool,
+        budget: Option<Duration>,
+        sliced: bool,
+        now: Instant,
+    ) {
         self.running = Some(Running {
             id,
             lane,
             step,
             since: now,
             budget,
+            sliced,
         });
+    }
+
+    /// The running request to stop now because a step of `lane` arrived:
+    /// one cut to a slice (a Plan, or a flooding session's step, on a
+    /// shared worker) when the arrival is a step of a robot at its control
+    /// rate (the first class of [`Queue`]). The slice bounds how long such
+    /// work holds the worker when it has the CPU to itself; when the
+    /// machine is busy (another process on the cores) an iteration takes
+    /// longer and the slice's end is only seen at the next one, so the
+    /// robot's step would still wait. Stopped, the work answers as a
+    /// deadline cut with its last iterate, like a slice that ended.
+    fn preempted_by(&self, lane: Lane, step: bool) -> Option<u64> {
+        let robot_step = step && matches!(lane, Lane::Session(_)) && !self.busy(lane);
+        self.running
+            .as_ref()
+            .filter(|r| robot_step && r.lane != lane && (r.sliced || self.first_step(r)))
+            .map(|r| r.id)
+    }
+
+    /// Whether `r` is its session's first step: a cold start, not cut to a
+    /// slice (cutting every one cost robots ramping up together their
+    /// first plans), but stopped for a robot already running
+    /// ([`Queue::preempted_by`]): the newcomer's next step goes on warm
+    /// from where it stopped.
+    fn first_step(&self, r: &Running) -> bool {
+        let Lane::Session(s) = r.lane else {
+            return false;
+        };
+        r.step && self.sessions.get(&s).is_some_and(|f| f.load.steps() == 0)
     }
 
     /// When the running one-shot request ends at the latest.
@@ -814,7 +860,15 @@ impl Pool {
                 return Err(gone(slot));
             }
         }
-        lock(&slot.queue).push(id, lane, generation, body, tx, Instant::now());
+        let preempt = {
+            let mut q = lock(&slot.queue);
+            let step = matches!(body, request::Body::Step(_));
+            q.push(id, lane, generation, body, tx, Instant::now());
+            q.preempted_by(lane, step)
+        };
+        if let Some(running) = preempt {
+            self.cancel_running(slot, |r| r.id == running);
+        }
         self.pump(slot);
         // One-shot work whose caller goes stops solving at once; a session's
         // step runs on (its late result is the next step's warm start) until
@@ -877,7 +931,8 @@ impl Pool {
                 let _ = reply.send(Err(gone(slot)));
                 continue;
             };
-            if let Some(slice) = q.slice_ms(lane) {
+            let slice = q.slice_ms(lane);
+            if let Some(slice) = slice {
                 cut_to_slice(&mut body, slice);
             }
             let budget = match &body {
@@ -901,7 +956,7 @@ impl Pool {
                 continue;
             }
             l.pending.insert(id, reply);
-            q.started(id, lane, step, budget, Instant::now());
+            q.started(id, lane, step, budget, slice.is_some(), Instant::now());
         }
     }
 
@@ -1289,7 +1344,9 @@ mod tests {
         /// Runs the next request for `ms` of worker time; its id.
         fn run(&mut self, ms: u64) -> Option<u64> {
             let job = self.q.next()?;
-            self.q.started(job.id, job.lane, job.step, None, self.now);
+            let sliced = self.q.slice_ms(job.lane).is_some();
+            self.q
+                .started(job.id, job.lane, job.step, None, sliced, self.now);
             assert!(self.q.next().is_none(), "one request at a time");
             self.wait(ms);
             assert!(self.q.finished(job.id, self.now).is_some());
@@ -1332,6 +1389,63 @@ mod tests {
             .filter_map(|_| sim.run(40).map(|id| id / 100))
             .collect();
         assert_eq!(rest, vec![1, 2, 3]);
+    }
+
+    /// Starts the next request (with its slice as the pump decides) and
+    /// leaves it running; its id.
+    fn start(sim: &mut Sim) -> u64 {
+        let job = sim.q.next().unwrap();
+        let sliced = sim.q.slice_ms(job.lane).is_some();
+        sim.q
+            .started(job.id, job.lane, job.step, None, sliced, sim.now);
+        job.id
+    }
+
+    #[test]
+    fn a_robot_s_step_stops_sliced_work_and_nothing_else() {
+        let mut sim = Sim::new(&[(1, 50.0), (2, 50.0), (3, 50.0)]);
+        // Session 4 is a robot at 10 Hz, session 1 floods.
+        sim.q.open(4, 50.0, load());
+        for k in 0..3 {
+            sim.push(400 + k, Lane::Session(4), step(4));
+            sim.run(3);
+            sim.wait(97);
+        }
+        flood(&mut sim, 1, 4, 2);
+        // A flooder's step is sliced on this shared worker: the robot's
+        // step stops it.
+        sim.push(1999, Lane::Session(1), step(1));
+        assert_eq!(start(&mut sim), 1999);
+        sim.push(499, Lane::Session(4), step(4));
+        assert_eq!(sim.q.preempted_by(Lane::Session(4), true), Some(1999));
+        // The flooder's own next step, or another's Open, stops nothing.
+        assert_eq!(sim.q.preempted_by(Lane::Session(1), true), None);
+        assert_eq!(sim.q.preempted_by(Lane::Session(2), false), None);
+        assert!(sim.q.finished(1999, sim.now).is_some());
+        assert_eq!(sim.run(3), Some(499));
+        // A Plan on a worker with sessions is sliced: stopped too.
+        sim.push(7, Lane::OneShot, plan(10_000.0));
+        assert_eq!(start(&mut sim), 7);
+        assert_eq!(sim.q.preempted_by(Lane::Session(4), true), Some(7));
+        assert!(sim.q.finished(7, sim.now).is_some());
+        // A newcomer's first (cold) step is stopped for a running robot...
+        sim.wait(100);
+        sim.push(200, Lane::Session(2), step(2));
+        assert_eq!(start(&mut sim), 200);
+        assert_eq!(sim.q.preempted_by(Lane::Session(4), true), Some(200));
+        assert!(sim.q.finished(200, sim.now).is_some());
+        // ...but a robot's later step (not sliced: session 2 does not
+        // flood) is not stopped by another robot's.
+        sim.wait(100);
+        sim.push(201, Lane::Session(2), step(2));
+        assert_eq!(start(&mut sim), 201);
+        assert_eq!(sim.q.preempted_by(Lane::Session(4), true), None);
+        assert!(sim.q.finished(201, sim.now).is_some());
+        // A Plan alone on a worker without sessions keeps its budget.
+        let mut alone = Sim::new(&[]);
+        alone.push(8, Lane::OneShot, plan(10_000.0));
+        assert_eq!(start(&mut alone), 8);
+        assert_eq!(alone.q.preempted_by(Lane::Session(4), true), None);
     }
 
     #[test]
@@ -1517,6 +1631,7 @@ mod tests {
             job.lane,
             job.step,
             Some(Duration::from_secs(10)),
+            false,
             sim.now,
         );
         assert_eq!(
