@@ -565,26 +565,33 @@ pub fn load_config(path: Option<&std::path::Path>) -> Result<Config, CliError> {
     }
 }
 
-fn select_scenarios(config: &Config, names: &[String]) -> Result<Vec<Scenario>, CliError> {
+/// The scenarios `names` asks for (none: every reference, path and
+/// sideways one), each with its number in the full list, which its
+/// realistic rows draw their box by ([`Row::seed`]): a scenario run alone
+/// meets the box and noise it meets in a run of them all.
+fn select_scenarios(config: &Config, names: &[String]) -> Result<Vec<(usize, Scenario)>, CliError> {
     let model = config.model();
     let mut all = Scenario::reference(&model);
     all.extend(Scenario::paths(&model));
     all.extend(Scenario::sideways(&model));
     if names.is_empty() {
-        return Ok(all);
+        return Ok(all.into_iter().enumerate().collect());
     }
     // Goals between the reference distances only when named.
     all.extend(Scenario::between(&model));
     names
         .iter()
         .map(|n| {
-            all.iter().find(|s| &s.name == n).cloned().ok_or_else(|| {
-                let known: Vec<_> = all.iter().map(|s| s.name.as_str()).collect();
-                CliError::Input(format!(
-                    "scenario: unknown `{n}`, expected one of {}",
-                    known.join(", ")
-                ))
-            })
+            all.iter()
+                .position(|s| &s.name == n)
+                .map(|i| (i, all[i].clone()))
+                .ok_or_else(|| {
+                    let known: Vec<_> = all.iter().map(|s| s.name.as_str()).collect();
+                    CliError::Input(format!(
+                        "scenario: unknown `{n}`, expected one of {}",
+                        known.join(", ")
+                    ))
+                })
         })
         .collect()
 }
@@ -762,7 +769,7 @@ pub fn bench(
             }
         }
         for row in rows.iter().filter(|r| r.draw == draw) {
-            for (index, scenario) in scenarios.iter().enumerate() {
+            for &(index, ref scenario) in &scenarios {
                 if !json {
                     eprintln!(
                         "running {} on the {} plant ({}), {} pushing …",
@@ -908,7 +915,7 @@ pub fn bench(
 /// `demo`: one closed-loop scenario on `row`'s plant, with progress and
 /// the outcome.
 pub fn demo(config: Config, row: &Row, scenario: &str) -> Result<bool, CliError> {
-    let scenario = select_scenarios(&config, &[scenario.to_string()])?.remove(0);
+    let (_, scenario) = select_scenarios(&config, &[scenario.to_string()])?.remove(0);
     let mut plant = row.plant(&config, &scenario, 0)?;
     let mut controller =
         Controller::new(config.clone()).map_err(|e| CliError::Runtime(e.to_string()))?;
@@ -995,19 +1002,45 @@ mod tests {
         assert_eq!(e.exit_code(), 2);
     }
 
+    fn scenarios_of(config: &Config, names: &[String]) -> Vec<Scenario> {
+        let numbered = select_scenarios(config, names).unwrap();
+        numbered.into_iter().map(|(_, s)| s).collect()
+    }
+
+    #[test]
+    fn a_named_scenario_keeps_its_number_in_the_full_list() {
+        let config = Config::default();
+        let all = select_scenarios(&config, &[]).unwrap();
+        assert!(all.iter().enumerate().all(|(i, (n, _))| i == *n));
+        let named = ["quarter_circle", "straight_1.5m", "s_curve"].map(String::from);
+        let numbers: Vec<_> = select_scenarios(&config, &named)
+            .unwrap()
+            .into_iter()
+            .map(|(n, s)| (n, s.name))
+            .collect();
+        let expect = |name: &str| all.iter().find(|(_, s)| s.name == name).unwrap().0;
+        assert_eq!(
+            numbers,
+            named.map(|n| (expect(&n), n)).to_vec(),
+            "the box of a scenario run alone is the one of the full run"
+        );
+        // Goals between the reference distances come after the full list.
+        let between = select_scenarios(&config, &["straight_1.75m".to_string()]).unwrap();
+        assert!(between[0].0 >= all.len());
+    }
+
     #[test]
     fn goals_between_the_reference_distances_run_only_when_named() {
         let config = Config::default();
-        let all = select_scenarios(&config, &[]).unwrap();
+        let all = scenarios_of(&config, &[]);
         assert_eq!(all.len(), 18);
         assert!(all
             .iter()
             .all(|s| !s.name.ends_with("_1.75m") && !s.name.ends_with("_2.25m")));
-        let named = select_scenarios(
+        let named = scenarios_of(
             &config,
             &["right45_2.25m".to_string(), "straight_1.75m".to_string()],
-        )
-        .unwrap();
+        );
         let model = config.model();
         assert!((named[0].distance(&model) - 2.25).abs() < 1e-9);
         assert!((named[1].distance(&model) - 1.75).abs() < 1e-9);
@@ -1019,7 +1052,7 @@ mod tests {
     #[test]
     fn the_sideways_goals_come_last_and_sit_beside_the_box() {
         let config = Config::default();
-        let all = select_scenarios(&config, &[]).unwrap();
+        let all = scenarios_of(&config, &[]);
         let names: Vec<_> = all.iter().map(|s| s.name.as_str()).collect();
         // The reference scenarios keep their places (realistic rows draw
         // their box by the index).
