@@ -113,7 +113,7 @@ impl Controller {
         let options = ipopt_options(&config);
         Ok(Self {
             solve: Solve::new(&config, &options, &tuning)?,
-            observer: observe::Observer::new(&config, tuning.delay),
+            observer: observe::Observer::new(&config, tuning.delay, tuning.friction),
             goals: Goals::new(),
             stall: Stall::default(),
             goal_tolerance: freepush_config::SessionSettings::default().goal_tolerance,

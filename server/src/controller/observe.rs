@@ -11,7 +11,7 @@ use freepush_model::state::{ix, STATE_NAMES};
 use freepush_model::{Model, State};
 
 use super::output::{Adjustment, Command};
-use crate::adapt::FrictionEstimator;
+use crate::adapt::{FrictionEstimator, FrictionTuning};
 use crate::config::{Config, MAX_DELAY_PERIODS};
 use crate::delay::{DelayEstimator, DelayTuning};
 use crate::ocp::x_index;
@@ -35,10 +35,15 @@ pub(super) struct Observer {
 }
 
 impl Observer {
-    pub(super) fn new(config: &Config, delay_tuning: DelayTuning) -> Self {
+    pub(super) fn new(
+        config: &Config,
+        delay_tuning: DelayTuning,
+        friction_tuning: FrictionTuning,
+    ) -> Self {
         let friction = config.adaptation.enabled.then(|| {
             FrictionEstimator::new(
                 config.adaptation,
+                friction_tuning,
                 &config.model(),
                 config.mpc.dt,
                 config.mpc.substeps,
@@ -193,7 +198,7 @@ mod tests {
         config.mpc.estimate_delay = false;
         let model = config.model();
         let (dt, substeps) = (config.mpc.dt, config.mpc.substeps);
-        let mut o = Observer::new(&config, DelayTuning::default());
+        let mut o = Observer::new(&config, DelayTuning::default(), FrictionTuning::default());
         let mut state: State = [0.0; NX];
         state[ix::V] = 0.2;
         state[ix::OMEGA] = -0.1;
@@ -210,7 +215,7 @@ mod tests {
         );
         // Without a delay the measured state is planned from as it is.
         config.mpc.delay_periods = 0;
-        let mut none = Observer::new(&config, DelayTuning::default());
+        let mut none = Observer::new(&config, DelayTuning::default(), FrictionTuning::default());
         none.set_in_flight(&[last]);
         assert_eq!(none.predict(&model, &state), state);
     }

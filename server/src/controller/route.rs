@@ -76,13 +76,15 @@ mod tests {
     use freepush_config::PathFinish;
 
     /// The default lead-in margin (`tuning.route.lead_in_margin`).
-    const LEAD_IN: f64 = 1.0;
+    fn lead_in() -> f64 {
+        crate::controller::tuning::RouteTuning::default().lead_in_margin
+    }
 
     /// Checks a route: it starts at the start along its heading, ends on
     /// the goal, turns with radius `radius` about the centre on the goal's
     /// side and then runs straight at the goal.
     fn check_route(start: [f64; 3], goal: [f64; 2], radius: f64) {
-        let pts = route(start, goal, radius, LEAD_IN).unwrap();
+        let pts = route(start, goal, radius, lead_in()).unwrap();
         let path = BoxPath::new(pts.clone(), None, 0.2, PathFinish::Stop).unwrap();
         assert_eq!(pts[0], [start[0], start[1]]);
         assert_eq!(*pts.last().unwrap(), goal);
@@ -126,7 +128,7 @@ mod tests {
     #[test]
     fn routes_turn_towards_the_goal_then_run_straight_to_it() {
         // Straight ahead: one line.
-        let pts = route([0.0, 0.0, 0.0], [1.5, 0.0], 1.0, LEAD_IN).unwrap();
+        let pts = route([0.0, 0.0, 0.0], [1.5, 0.0], 1.0, lead_in()).unwrap();
         assert!(pts.iter().all(|p| p[1] == 0.0) && *pts.last().unwrap() == [1.5, 0.0]);
         // Left and right of the heading, far enough for the full radius.
         check_route([0.0, 0.0, 0.0], [1.0, 1.7], 1.0);
@@ -136,18 +138,21 @@ mod tests {
         check_route([0.0, 0.0, 0.0], [-2.0, 0.5], 1.0);
         check_route([0.0, 0.0, 0.0], [0.5, 0.866], 0.5);
         // Inside the turning circle: straight on first, until the goal is
-        // LEAD_IN of a radius outside the circle of the turn.
+        // lead_in() of a radius outside the circle of the turn.
         for (goal, r) in [([0.5, 0.866], 1.0), ([0.0, -0.5], 0.3), ([0.0, 0.6], 0.6)] {
-            let pts = route([0.0, 0.0, 0.0], goal, r, LEAD_IN).unwrap();
+            let pts = route([0.0, 0.0, 0.0], goal, r, lead_in()).unwrap();
             let lead: Vec<_> = pts.iter().take_while(|p| p[1] == 0.0).collect();
             let turn_at = lead.last().unwrap()[0];
             assert!(turn_at > goal[0], "{goal:?}: turns at x = {turn_at}");
             let centre = [turn_at, r * goal[1].signum()];
             let gap = (goal[0] - centre[0]).hypot(goal[1] - centre[1]);
-            assert!((gap - r * (1.0 + LEAD_IN)).abs() < 1e-9, "{goal:?}: {gap}");
+            assert!(
+                (gap - r * (1.0 + lead_in())).abs() < 1e-9,
+                "{goal:?}: {gap}"
+            );
             check_route([turn_at, 0.0, 0.0], goal, r);
         }
         // On the box: no route.
-        assert_eq!(route([1.0, 2.0, 0.3], [1.0, 2.0], 0.3, LEAD_IN), None);
+        assert_eq!(route([1.0, 2.0, 0.3], [1.0, 2.0], 0.3, lead_in()), None);
     }
 }

@@ -31,6 +31,8 @@ pub struct ControllerTuning {
     pub delay: crate::delay::DelayTuning,
     /// The cold-start templates' ([`crate::template`]).
     pub templates: crate::template::TemplateTuning,
+    /// The online friction estimator's (`adaptation.enabled`).
+    pub friction: crate::adapt::FrictionTuning,
 }
 
 impl ControllerTuning {
@@ -45,7 +47,8 @@ impl ControllerTuning {
         self.calm.validate()?;
         self.slow_finish.validate()?;
         self.delay.validate()?;
-        self.templates.validate()
+        self.templates.validate()?;
+        self.friction.validate()
     }
 
     /// Reads a partial JSON object (absent fields keep their defaults) and
@@ -522,6 +525,10 @@ mod tests {
                 "tuning.route.max_reroutes",
             ),
             (r#"{"calm": {"lok": 1}}"#, "tuning.calm.lok"),
+            (
+                r#"{"friction": {"min_segment": 2}}"#,
+                "tuning.friction.min_segment",
+            ),
             (
                 r#"{"tight_turn": {"radius_fraction": 2}}"#,
                 "tuning.tight_turn.radius_fraction",

@@ -42,26 +42,84 @@
 use std::collections::VecDeque;
 
 use freepush_config::adapt::AdaptationSettings;
+use freepush_config::mpc::check_count;
 use freepush_model::contact::wrap_angle;
+use freepush_model::params::check_range;
 use freepush_model::state::ix;
+use freepush_model::ParamError;
 use freepush_model::{Control, Model, ObjectParams, State};
+use serde::{Deserialize, Serialize};
 
-/// Largest distance, m, between the measured robot position and where its
-/// measured velocities carry it over one period for the period to count
-/// as one: about five standard deviations of the difference of two poses
-/// with 2 mm of noise, and less than a period's travel at 0.15 m/s.
-const CONTINUITY_POSITION: f64 = 0.015;
-/// The same for the heading, rad (about 5°: 0.5° of noise on each pose).
-const CONTINUITY_HEADING: f64 = 0.09;
-/// Gauss–Newton iterations on a segment's start offsets before its slope
-/// in μ is taken.
-const OFFSET_ITERATIONS: usize = 2;
-/// A segment's linearisation is refreshed when the estimate has moved
-/// this fraction of `object.mu` away from where it was made.
-const RELINEARISE: f64 = 0.02;
-/// Shortest rollout segment that is fitted, periods: with its start's
-/// four offsets free, fewer leave nothing to tell μ by.
-const MIN_SEGMENT: usize = 3;
+/// The friction estimator's own numbers (not user settings: they follow
+/// from the sensing the realistic rows model and from the fit's algebra),
+/// a family of [`crate::controller::ControllerTuning`] (`tuning.friction`).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct FrictionTuning {
+    /// Largest distance, m, between the measured robot position and where
+    /// its measured velocities carry it over one period for the period to
+    /// count as one: about five standard deviations of the difference of
+    /// two poses with 2 mm of noise (5 · √2 · 2 mm = 14 mm), and less than
+    /// a period's travel at 0.15 m/s. Default 0.015.
+    pub continuity_position: f64,
+    /// The same for the heading, rad: 5 · √2 · 0.5° of noise on each pose
+    /// is about 3.5°, rounded up to about 5° for the robot's own turn-rate
+    /// lag. Default 0.09.
+    pub continuity_heading: f64,
+    /// Gauss–Newton iterations on a segment's start offsets (φ, d and
+    /// their rates) before its slope in μ is taken: the measured rates are
+    /// filtered differences that lag, and one iteration from them leaves
+    /// the offsets' own nonlinearity in the slope. Default 2.
+    pub offset_iterations: usize,
+    /// A segment's linearisation is refreshed when the estimate has moved
+    /// this fraction of `object.mu` away from where it was made: well
+    /// inside the ±25 % a 10 s window pins μ to, so a stale slope moves
+    /// the estimate by less than its own spread. Default 0.02.
+    pub relinearise: f64,
+    /// Shortest rollout segment that is fitted, periods: a segment has
+    /// five unknowns (its start's four offsets and μ) and each period two
+    /// residuals (φ, d), so three periods are the fewest that leave
+    /// anything to tell μ by. Default 3.
+    pub min_segment: usize,
+}
+
+impl Default for FrictionTuning {
+    fn default() -> Self {
+        Self {
+            continuity_position: 0.015,
+            continuity_heading: 0.09,
+            offset_iterations: 2,
+            relinearise: 0.02,
+            min_segment: 3,
+        }
+    }
+}
+
+impl FrictionTuning {
+    /// Checks every field's range, naming it `tuning.friction.<field>`.
+    pub fn validate(&self) -> Result<(), ParamError> {
+        check_range(
+            "tuning.friction.continuity_position",
+            self.continuity_position,
+            0.0,
+            10.0,
+        )?;
+        check_range(
+            "tuning.friction.continuity_heading",
+            self.continuity_heading,
+            0.0,
+            std::f64::consts::PI,
+        )?;
+        check_count(
+            "tuning.friction.offset_iterations",
+            self.offset_iterations,
+            0,
+            100,
+        )?;
+        check_range("tuning.friction.relinearise", self.relinearise, 0.0, 10.0)?;
+        check_count("tuning.friction.min_segment", self.min_segment, 3, 1000)
+    }
+}
 
 /// One informative control period.
 #[derive(Debug, Clone, Copy)]
@@ -95,6 +153,7 @@ struct Linear {
 #[derive(Debug, Clone)]
 pub struct FrictionEstimator {
     settings: AdaptationSettings,
+    tuning: FrictionTuning,
     /// The controller's model at `object.mu`.
     nominal: Model,
     dt: f64,
@@ -118,9 +177,16 @@ pub struct Update {
 impl FrictionEstimator {
     /// An estimator for a controller whose model is `model`, stepping `dt`
     /// with `substeps` RK4 steps per period.
-    pub fn new(settings: AdaptationSettings, model: &Model, dt: f64, substeps: usize) -> Self {
+    pub fn new(
+        settings: AdaptationSettings,
+        tuning: FrictionTuning,
+        model: &Model,
+        dt: f64,
+        substeps: usize,
+    ) -> Self {
         Self {
             settings,
+            tuning,
             nominal: *model,
             dt,
             substeps: substeps.max(1),
@@ -224,21 +290,21 @@ impl FrictionEstimator {
         ];
         let next = model.rk4(from, &control, dt, self.substeps);
         let moved_as_measured = (next[ix::X] - to[ix::X]).hypot(next[ix::Y] - to[ix::Y])
-            <= CONTINUITY_POSITION
-            && wrap_angle(next[ix::THETA] - to[ix::THETA]).abs() <= CONTINUITY_HEADING;
+            <= self.tuning.continuity_position
+            && wrap_angle(next[ix::THETA] - to[ix::THETA]).abs() <= self.tuning.continuity_heading;
         moved_as_measured.then_some(control)
     }
 
     /// Whether a segment is fitted: closed and long enough.
-    fn fits(segment: &Segment) -> bool {
-        segment.closed && segment.samples.len() >= MIN_SEGMENT
+    fn fits(&self, segment: &Segment) -> bool {
+        segment.closed && segment.samples.len() >= self.tuning.min_segment
     }
 
     /// Informative periods in segments that are fitted.
     fn usable(&self) -> usize {
         self.segments
             .iter()
-            .filter(|s| Self::fits(s))
+            .filter(|s| self.fits(s))
             .map(|s| s.samples.len())
             .sum()
     }
@@ -305,7 +371,7 @@ impl FrictionEstimator {
         // First the start's offsets at this μ (Gauss–Newton on them, which
         // the lagged measured rates need), then the cost's slope in μ there
         // with the offsets eliminated.
-        for pass in 0..=OFFSET_ITERATIONS {
+        for pass in 0..=self.tuning.offset_iterations {
             self.residuals(&model, samples, &offset, &mut r);
             for i in 0..4 {
                 let mut o = offset;
@@ -320,7 +386,7 @@ impl FrictionEstimator {
             let Some(ac) = solve4(a, c) else {
                 return none;
             };
-            if pass < OFFSET_ITERATIONS {
+            if pass < self.tuning.offset_iterations {
                 for i in 0..4 {
                     offset[i] -= ac[i];
                 }
@@ -352,7 +418,7 @@ impl FrictionEstimator {
         }
         let mu = self.mu;
         for k in 0..self.segments.len() {
-            if Self::fits(&self.segments[k]) && self.segments[k].linear.is_none() {
+            if self.fits(&self.segments[k]) && self.segments[k].linear.is_none() {
                 let linear = self.linearise(&self.segments[k].samples, mu);
                 self.segments[k].linear = Some(linear);
             }
@@ -364,7 +430,7 @@ impl FrictionEstimator {
             .filter_map(|(k, s)| s.linear.map(|l| (k, (l.mu - mu).abs())))
             .max_by(|a, b| a.1.total_cmp(&b.1));
         if let Some((k, away)) = stalest {
-            if away > RELINEARISE * mu0 {
+            if away > self.tuning.relinearise * mu0 {
                 let linear = self.linearise(&self.segments[k].samples, mu);
                 self.segments[k].linear = Some(linear);
             }
@@ -415,230 +481,4 @@ fn solve4(mut a: [[f64; 4]; 4], mut b: [f64; 4]) -> Option<[f64; 4]> {
 }
 
 #[cfg(test)]
-mod tests {
-    use super::*;
-    use freepush_model::RobotParams;
-
-    /// A small deterministic normal generator (xorshift and Box–Muller).
-    struct Noise(u64);
-
-    impl Noise {
-        fn uniform(&mut self) -> f64 {
-            self.0 ^= self.0 << 13;
-            self.0 ^= self.0 >> 7;
-            self.0 ^= self.0 << 17;
-            (self.0 >> 11) as f64 / (1u64 << 53) as f64
-        }
-
-        fn normal(&mut self) -> f64 {
-            let (u1, u2) = (self.uniform().max(1e-300), self.uniform());
-            (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
-        }
-    }
-
-    fn model(mu: f64) -> Model {
-        Model::new(
-            RobotParams::default(),
-            ObjectParams {
-                mu,
-                ..ObjectParams::default()
-            },
-        )
-    }
-
-    const DT: f64 = 0.1;
-
-    /// Measured states of a push by the model at `truth`, observed as the
-    /// service observes a robot: robot and box poses with `sigma_m` /
-    /// `sigma_rad` of noise, exact odometry, and the contact rates a
-    /// filtered difference of the poses ([`Model::estimate`]). The robot
-    /// speeds up to 0.2 m/s and weaves, and the box starts off-centre.
-    fn observed_push(truth: &Model, periods: usize, sigma: (f64, f64), seed: u64) -> Vec<State> {
-        let mut noise = Noise(seed);
-        let mut x: State = [0.0, 0.0, 0.0, 0.05, 0.0, 0.1, 0.0, 0.0, 0.0];
-        let mut previous: Option<(freepush_model::Observation, freepush_model::ContactEstimate)> =
-            None;
-        let mut out = Vec::new();
-        for k in 0..periods {
-            let (robot, object) = truth.poses(&x);
-            let mut jitter = |p: [f64; 3]| {
-                [
-                    p[0] + sigma.0 * noise.normal(),
-                    p[1] + sigma.0 * noise.normal(),
-                    p[2] + sigma.1 * noise.normal(),
-                ]
-            };
-            let obs = freepush_model::Observation {
-                time: k as f64 * DT,
-                robot: jitter(robot),
-                v: x[ix::V],
-                omega: x[ix::OMEGA],
-                object: jitter(object),
-                object_twist: None,
-            };
-            let e = truth.estimate(&obs, previous.as_ref().map(|(o, e)| (o, e)));
-            out.push(e.state);
-            previous = Some((obs, e));
-            let t = k as f64 * DT;
-            let v = (0.05 + 0.3 * t).min(0.15 + 0.05 * (2.1 * t).sin());
-            let omega = 0.4 * (2.0 * t).sin();
-            x = truth.track_velocity(&x, v, omega, DT, 4);
-        }
-        out
-    }
-
-    fn settings() -> AdaptationSettings {
-        AdaptationSettings {
-            enabled: true,
-            ..AdaptationSettings::default()
-        }
-    }
-
-    fn run(estimator: &mut FrictionEstimator, states: &[State]) -> Update {
-        let mut last = Update {
-            mu: estimator.mu(),
-            fitted: false,
-        };
-        for s in states {
-            last = estimator.observe(s);
-        }
-        last
-    }
-
-    /// Settings that trust the data: observations without noise.
-    fn exact() -> AdaptationSettings {
-        AdaptationSettings {
-            noise_m: 1e-5,
-            ..settings()
-        }
-    }
-
-    #[test]
-    fn recovers_a_different_mu_from_exact_observations() {
-        let nominal = model(0.4);
-        for truth in [0.3, 0.5, 0.7] {
-            let states = observed_push(&model(truth), 250, (0.0, 0.0), 1);
-            let mut e = FrictionEstimator::new(exact(), &nominal, DT, 1);
-            let u = run(&mut e, &states);
-            assert!(u.fitted, "{truth}: {} samples", e.samples());
-            assert!(
-                (u.mu - truth).abs() < 0.03 * truth,
-                "true {truth}, estimated {}",
-                u.mu
-            );
-        }
-    }
-
-    #[test]
-    fn moves_towards_the_true_mu_through_pose_noise() {
-        // With 2 mm / 0.5° of pose noise a 10 s window pins μ to about
-        // ±25 % (pushing hardly depends on μ: friction balances the push
-        // whatever its scale, and only the box's transients show it), as
-        // much as the prior, so the estimate goes part of the way, and not
-        // on every run: over six noise draws, on average.
-        let nominal = model(0.4);
-        for truth in [0.25, 0.6] {
-            let estimates: Vec<f64> = (1..=6)
-                .map(|seed| {
-                    let states =
-                        observed_push(&model(truth), 250, (0.002, 0.5f64.to_radians()), seed);
-                    let mut e = FrictionEstimator::new(settings(), &nominal, DT, 1);
-                    let u = run(&mut e, &states);
-                    assert!(u.fitted);
-                    u.mu
-                })
-                .collect();
-            let mean = estimates.iter().sum::<f64>() / estimates.len() as f64;
-            let moved = (mean - 0.4) / (truth - 0.4);
-            assert!(
-                (0.25..1.2).contains(&moved),
-                "true {truth}: {estimates:.3?}, mean moved {moved:.2} of the way"
-            );
-        }
-    }
-
-    #[test]
-    fn stays_inside_its_range() {
-        let nominal = model(0.4);
-        let states = observed_push(&model(1.2), 250, (0.0, 0.0), 1);
-        // Four RK4 steps a period: at μ = 1.2 one step of 0.1 s is too
-        // coarse for the box's time constant to be told apart.
-        let mut e = FrictionEstimator::new(exact(), &nominal, DT, 4);
-        let u = run(&mut e, &states);
-        assert!(u.fitted);
-        assert_eq!(u.mu, 0.8, "clamped to max_scale × mu");
-    }
-
-    #[test]
-    fn does_not_move_on_uninformative_periods() {
-        let nominal = model(0.4);
-        let mut e = FrictionEstimator::new(settings(), &nominal, DT, 1);
-        // Robot and box at rest.
-        let rest: State = [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.1, 0.0, 0.0];
-        let u = run(&mut e, &vec![rest; 100]);
-        assert_eq!((u.mu, u.fitted, e.samples()), (0.4, false, 0));
-        // A moving push whose contact point is beyond the face's end (the
-        // box has slid off): nothing is kept.
-        let off: Vec<State> = observed_push(&model(0.7), 60, (0.0, 0.0), 1)
-            .into_iter()
-            .map(|mut x| {
-                x[ix::D] = 0.4;
-                x
-            })
-            .collect();
-        let u = run(&mut e, &off);
-        assert_eq!((u.mu, u.fitted, e.samples()), (0.4, false, 0));
-        // Two periods of three missing once the robot is at speed: it is
-        // never where its velocities lead, so no period counts.
-        e.reset();
-        let gappy: Vec<State> = observed_push(&model(0.7), 120, (0.0, 0.0), 1)
-            .into_iter()
-            .skip(10)
-            .step_by(3)
-            .collect();
-        let u = run(&mut e, &gappy);
-        assert_eq!((u.mu, u.fitted, e.samples()), (0.4, false, 0));
-    }
-
-    #[test]
-    fn waits_for_enough_samples_and_resets_to_the_configured_mu() {
-        let nominal = model(0.4);
-        let s = settings();
-        let states = observed_push(&model(0.6), 120, (0.0, 0.0), 1);
-        let mut e = FrictionEstimator::new(s, &nominal, DT, 1);
-        let mut first_fit = None;
-        for (k, x) in states.iter().enumerate() {
-            let u = e.observe(x);
-            if !u.fitted {
-                assert_eq!(u.mu, 0.4, "period {k}");
-            } else if first_fit.is_none() {
-                first_fit = Some(e.samples());
-            }
-        }
-        // The first fit comes once min_samples periods are in segments long
-        // enough to fit (a short one at the end does not count yet).
-        let first = first_fit.expect("fitted");
-        assert!(
-            (s.min_samples..s.min_samples + MIN_SEGMENT).contains(&first),
-            "{first}"
-        );
-        assert!(e.samples() <= s.window);
-        e.reset();
-        assert_eq!((e.mu(), e.samples()), (0.4, 0));
-    }
-
-    #[test]
-    fn a_long_push_is_fitted_on_most_of_its_steps() {
-        // What a fit costs is a benchmark figure (docs/decisions/friction-adaptation.md),
-        // not a test's: this checks that a
-        // long noisy push keeps the estimator fitting, step after step.
-        let nominal = model(0.4);
-        let states = observed_push(&model(0.5), 300, (0.002, 0.5f64.to_radians()), 3);
-        let mut e = FrictionEstimator::new(settings(), &nominal, DT, 1);
-        let fits: usize = states
-            .iter()
-            .map(|x| usize::from(e.observe(x).fitted))
-            .sum();
-        assert!(fits > 150, "{fits} fits");
-    }
-}
+mod tests;
