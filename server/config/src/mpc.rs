@@ -153,8 +153,10 @@ pub struct MpcSettings {
     /// Path goals only: weight of the box's squared distance across the
     /// path to its reference at every interval (the reference advances
     /// along the path at the path's speed from the box's progress).
-    /// Default 3, chosen with `path_lag_fraction` on the physics plant
-    /// (docs/decisions/paths.md). Range [0, 10⁶].
+    /// Default 5: the physics plant's realistic `s_curve` then arrives on
+    /// every draw (at 3 it passed its end 0.07 m beside on one in seven,
+    /// the bumper's friction swinging the box inside the last arc), with
+    /// `path_lag_fraction` (docs/decisions/paths.md). Range [0, 10⁶].
     pub path_weight: f64,
     /// Path goals and routes: weight of the error *along* the path (lag behind
     /// or lead on the reference) as a fraction of `path_weight`, the
@@ -275,7 +277,7 @@ impl Default for MpcSettings {
             hessian: HessianStrategy::default(),
             linear_solver: LinearSolver::default(),
             tol: 1e-4,
-            path_weight: 3.0,
+            path_weight: 5.0,
             path_lag_fraction: 0.3,
             route_speed: 0.2,
             route_radius: 0.6,
