@@ -94,6 +94,9 @@ pub struct LoopOutcome {
     pub reconnects: u32,
     /// Wall time of the whole run, s.
     pub wall_time: f64,
+    /// The server gave the goal up after a miss (the reply's `miss`); the
+    /// run ended there.
+    pub given_up: Option<pb::MissReason>,
 }
 
 impl LoopOutcome {
@@ -200,7 +203,8 @@ async fn run_target(
     let mut error = distance(plant.object_pose());
     let mut reached = done(plant.object_pose());
     let mut seq = 0u64;
-    while !reached && plant.time() < options.time_limit - 1e-9 {
+    let mut given_up = None;
+    while !reached && given_up.is_none() && plant.time() < options.time_limit - 1e-9 {
         if let Some(t) = &mut ticker {
             t.tick().await;
         }
@@ -220,6 +224,9 @@ async fn run_target(
         plant.step(record.reply.v, record.reply.omega);
         error = distance(plant.object_pose());
         reached = done(plant.object_pose());
+        given_up = pb::MissReason::try_from(record.reply.miss)
+            .ok()
+            .filter(|m| *m != pb::MissReason::None);
         progress(&record);
         steps.push(record);
         seq += 1;
@@ -234,5 +241,6 @@ async fn run_target(
         steps,
         reconnects: session.reconnects() - reconnects_before,
         wall_time: start.elapsed().as_secs_f64(),
+        given_up,
     })
 }

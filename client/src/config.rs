@@ -335,6 +335,19 @@ impl SessionConfigBuilder {
         self
     }
 
+    /// What a pose goal's miss does: a new route (the default) or a stop
+    /// where the box is.
+    pub fn on_miss(mut self, on_miss: pb::OnMiss) -> Self {
+        self.session.on_miss = on_miss as i32;
+        self
+    }
+
+    /// The length of the new routes one goal may be given after misses, m.
+    pub fn max_reroute_travel(mut self, m: f64) -> Self {
+        self.session.max_reroute_travel = Some(m);
+        self
+    }
+
     /// Separation above which the contact counts as lost, m
     pub fn contact_tolerance(mut self, m: f64) -> Self {
         self.session.contact_tolerance = Some(m);
@@ -462,5 +475,18 @@ mod tests {
                 .field,
             "mpc.hessian"
         );
+    }
+
+    #[test]
+    fn a_session_says_what_a_miss_does() {
+        let s = SessionConfigBuilder::new(1.5, 0.2)
+            .on_miss(pb::OnMiss::Stop)
+            .max_reroute_travel(3.0)
+            .build();
+        assert_eq!(s.on_miss, pb::OnMiss::Stop as i32);
+        assert_eq!(s.max_reroute_travel, Some(3.0));
+        let s = SessionConfigBuilder::new(1.5, 0.2).build();
+        assert_eq!(s.on_miss, pb::OnMiss::Unspecified as i32);
+        assert_eq!(s.max_reroute_travel, None);
     }
 }

@@ -457,6 +457,7 @@ mod tests {
             steps,
             reconnects: 0,
             wall_time: 0.1,
+            given_up: None,
         };
         let svg = render(&outcome, &model, 0.05, "test <push>");
         assert!(svg.starts_with("<svg"));

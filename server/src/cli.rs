@@ -246,6 +246,14 @@ pub struct ScenarioReport {
     pub lateral_max_m: Option<f64>,
     /// Arc length travelled by the true box, m.
     pub box_travel_m: f64,
+    /// That over the distance the box had to go (the straight line to a
+    /// pose goal, a path's length).
+    pub travel_ratio: f64,
+    /// Pose goals: the length of the new routes the goal was given, m.
+    pub reroute_travel_m: f64,
+    /// The goal was given up after a miss: why (`stopped`, `travel_limit`,
+    /// `reroutes_exhausted`; null otherwise). The run ended there.
+    pub miss: Option<&'static str>,
     /// The true box's floor friction μ_g (the controller's `object.mu` in
     /// nominal rows, a draw within ±20 % of it in realistic ones).
     pub plant_mu: f64,
@@ -493,6 +501,9 @@ pub fn report_of(
         seed: row.realistic.then_some(row.seed),
         reached: out.reached,
         box_travel_m: out.box_travel(),
+        travel_ratio: out.box_travel() / distance,
+        reroute_travel_m: out.steps.last().map_or(0.0, |s| s.output.reroute_travel),
+        miss: out.miss.map(crate::controller::Miss::as_str),
         plant_mu,
         plant_contact_mu: row.plant_contact_mu(),
         friction_mu_estimate: out.steps.last().and_then(|s| s.output.friction_mu),

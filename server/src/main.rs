@@ -59,6 +59,14 @@ enum Command {
         /// (a session's `goal_tolerance`).
         #[arg(long, default_value_t = freepush_server::config::SessionSettings::default().goal_tolerance)]
         goal_tolerance: f64,
+        /// What a pose goal's miss does (a session's `on_miss`): reroute or
+        /// stop [default: reroute].
+        #[arg(long, value_parser = ["reroute", "stop"])]
+        on_miss: Option<String>,
+        /// The length of the new routes one goal may be given, m (a
+        /// session's `max_reroute_travel`).
+        #[arg(long, default_value_t = freepush_server::config::SessionSettings::default().max_reroute_travel)]
+        max_reroute_travel: f64,
         /// Simulated time after which a scenario counts as not reached, s.
         #[arg(long, default_value_t = freepush_server::sim::RunLimits::default().time_limit)]
         time_limit: f64,
@@ -138,6 +146,8 @@ fn run(cli: Cli) -> Result<bool, CliError> {
             rows,
             modes,
             goal_tolerance,
+            on_miss,
+            max_reroute_travel,
             time_limit,
             no_templates,
             no_seed_templates,
@@ -161,6 +171,8 @@ fn run(cli: Cli) -> Result<bool, CliError> {
             // The range of a session's goal_tolerance; an hour of simulated time.
             check_range("--goal-tolerance", goal_tolerance, 0.001, 10.0)
                 .and_then(|()| check_range("--time-limit", time_limit, 0.1, 3600.0))
+                // The range of a session's max_reroute_travel.
+                .and_then(|()| check_range("--max-reroute-travel", max_reroute_travel, 0.0, 1000.0))
                 .map_err(|e| CliError::Input(e.to_string()))?;
             if let Some(mu) = plant_contact_mu {
                 // The physics plant's own check, reported under the flag's name.
@@ -203,6 +215,14 @@ fn run(cli: Cli) -> Result<bool, CliError> {
                 freepush_server::sim::RunLimits {
                     tolerance: goal_tolerance,
                     time_limit,
+                    miss: freepush_server::controller::MissRule {
+                        on_miss: match on_miss.as_deref() {
+                            Some("stop") => freepush_server::config::OnMiss::Stop,
+                            Some(_) => freepush_server::config::OnMiss::Reroute,
+                            None => freepush_server::config::OnMiss::default(),
+                        },
+                        max_reroute_travel,
+                    },
                 },
                 cli::BenchOutput {
                     json,

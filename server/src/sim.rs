@@ -18,7 +18,7 @@ use freepush_config::PathTracker;
 use freepush_model::{ContactEstimate, Model, Observation, State};
 use freepush_plant::Plant;
 
-use crate::controller::{Controller, ControllerError, StepOutput};
+use crate::controller::{Controller, ControllerError, Miss, MissRule, StepOutput};
 
 /// A closed-loop task: start state and object goal position, or a path
 /// for the object (whose last waypoint is then the goal).
@@ -167,6 +167,9 @@ pub struct RunLimits {
     pub tolerance: f64,
     /// Simulated time limit, s. Default 40.
     pub time_limit: f64,
+    /// What a pose goal's miss does (a session's `on_miss` and
+    /// `max_reroute_travel`); a goal given up ends the run. Default theirs.
+    pub miss: MissRule,
 }
 
 impl Default for RunLimits {
@@ -174,6 +177,7 @@ impl Default for RunLimits {
         Self {
             tolerance: freepush_config::SessionSettings::default().goal_tolerance,
             time_limit: 40.0,
+            miss: MissRule::default(),
         }
     }
 }
@@ -215,6 +219,9 @@ pub struct RunOutcome {
     pub sim_time: f64,
     pub final_object: [f64; 3],
     pub steps: Vec<StepRecord>,
+    /// The controller gave the goal up after a miss: why (the run ended
+    /// there, the robot stopped).
+    pub miss: Option<Miss>,
 }
 
 impl RunOutcome {
@@ -258,6 +265,7 @@ pub fn run(
 ) -> Result<RunOutcome, ControllerError> {
     let model = controller.config().model();
     controller.set_goal_tolerance(limits.tolerance)?;
+    controller.set_miss_rule(limits.miss)?;
     controller.reset();
     if scenario.path.is_some() || controller.path().is_some() {
         controller.set_path(scenario.path.clone());
@@ -273,7 +281,8 @@ pub fn run(
     let mut previous: Option<(Observation, ContactEstimate)> = None;
     let mut reached = done(plant.object_pose());
     let mut error = error_of(plant.object_pose());
-    while !reached && plant.time() < limits.time_limit - 1e-9 {
+    let mut miss = None;
+    while !reached && miss.is_none() && plant.time() < limits.time_limit - 1e-9 {
         let obs = plant.observe();
         let started = Instant::now();
         let estimate = model.estimate(&obs, previous.as_ref().map(|(o, e)| (o, e)));
@@ -295,6 +304,7 @@ pub fn run(
                 .map(|p| p.nearest([object[0], object[1]]).distance),
         };
         plant.step(record.output.command.v, record.output.command.omega);
+        miss = record.output.miss;
         previous = Some((obs, estimate));
         error = error_of(plant.object_pose());
         reached = done(plant.object_pose());
@@ -308,5 +318,6 @@ pub fn run(
         sim_time: plant.time(),
         final_object: plant.object_pose(),
         steps,
+        miss,
     })
 }

@@ -201,6 +201,7 @@ fn a_box_that_ran_past_its_goal_is_brought_back_along_a_new_route() {
     let limits = RunLimits {
         tolerance: 0.03,
         time_limit: 60.0,
+        ..RunLimits::default()
     };
     let out = run(
         &mut controller,

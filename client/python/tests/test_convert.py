@@ -277,6 +277,16 @@ def test_session_config_takes_session_keys_from_the_dict_or_the_options() -> Non
     assert whole.goal.x == 2.0 and whole.include_plan
 
 
+def test_session_config_says_what_a_miss_does() -> None:
+    a = session_config({"on_miss": "stop", "max_reroute_travel": 3.0}, goal=(1.5, 0.0))
+    b = session_config(None, (1.5, 0.0), on_miss="ON_MISS_STOP", max_reroute_travel=3.0)
+    assert a == b
+    assert a.on_miss == pb.ON_MISS_STOP and a.max_reroute_travel == 3.0
+    default = session_config(None, (1.5, 0.0))
+    assert default.on_miss == pb.ON_MISS_UNSPECIFIED
+    assert not default.HasField("max_reroute_travel")
+
+
 def test_session_config_refuses_unknown_keys_and_a_missing_goal() -> None:
     with pytest.raises(freepush.InputError) as e:
         session_config({"mpc": {}, "goal_tolerence": 0.1}, goal=(1, 0))

@@ -9,7 +9,7 @@ use freepush_proto::v1 as pb;
 
 use crate::path::{BoxPath, PathFinish, DEFAULT_PATH_SPEED};
 use crate::{
-    AdaptationSettings, Config, HessianStrategy, LinearSolver, MpcMode, MpcSettings,
+    AdaptationSettings, Config, HessianStrategy, LinearSolver, MpcMode, MpcSettings, OnMiss,
     SessionSettings,
 };
 
@@ -539,6 +539,25 @@ pub fn path(p: &pb::Path, config: &Config) -> Result<BoxPath, ParamError> {
     path_from_proto(p, config).map_err(|e| e.under("path"))
 }
 
+/// A `SessionConfig.on_miss` value (a `pb::OnMiss`), checked; unspecified
+/// is the default.
+pub fn on_miss(value: i32) -> Result<OnMiss, ParamError> {
+    match pb::OnMiss::try_from(value) {
+        Ok(pb::OnMiss::Unspecified) => Ok(OnMiss::default()),
+        Ok(pb::OnMiss::Reroute) => Ok(OnMiss::Reroute),
+        Ok(pb::OnMiss::Stop) => Ok(OnMiss::Stop),
+        Err(_) => Err(unknown_enum("on_miss", value)),
+    }
+}
+
+/// The message value of `on_miss`.
+pub fn on_miss_to_proto(on_miss: OnMiss) -> pb::OnMiss {
+    match on_miss {
+        OnMiss::Reroute => pb::OnMiss::Reroute,
+        OnMiss::Stop => pb::OnMiss::Stop,
+    }
+}
+
 /// The opening message of a Control stream, checked.
 #[derive(Debug, Clone)]
 pub struct SessionSetup {
@@ -585,6 +604,12 @@ impl SessionSetup {
             &mut settings.contact_tolerance,
             "contact_tolerance",
             s.contact_tolerance,
+        )?;
+        settings.on_miss = on_miss(s.on_miss)?;
+        set(
+            &mut settings.max_reroute_travel,
+            "max_reroute_travel",
+            s.max_reroute_travel,
         )?;
         settings.validate()?;
         Ok(Self {
@@ -832,6 +857,35 @@ mod tests {
         assert_eq!(s.settings, SessionSettings::default());
         let no_goal = pb::SessionConfig::default();
         assert_eq!(err_field(&no_goal), "goal");
+    }
+
+    #[test]
+    fn a_session_says_what_a_miss_does() {
+        let s = SessionSetup::from_proto(
+            &pb::SessionConfig {
+                on_miss: pb::OnMiss::Stop as i32,
+                max_reroute_travel: Some(0.0),
+                ..session(pb::Config::default())
+            },
+            &ProtoDefaults::default(),
+        )
+        .unwrap();
+        assert_eq!(s.settings.on_miss, OnMiss::Stop);
+        assert_eq!(s.settings.max_reroute_travel, 0.0);
+        let s = SessionSetup::from_proto(
+            &pb::SessionConfig {
+                on_miss: pb::OnMiss::Reroute as i32,
+                ..session(pb::Config::default())
+            },
+            &ProtoDefaults::default(),
+        )
+        .unwrap();
+        assert_eq!(s.settings.on_miss, OnMiss::Reroute);
+        assert_eq!(
+            s.settings.max_reroute_travel,
+            crate::MAX_REROUTE_TRAVEL,
+            "unset: the default"
+        );
     }
 
     #[test]
@@ -1475,6 +1529,20 @@ mod tests {
                     ..session(pb::Config::default())
                 },
                 "contact_tolerance",
+            ),
+            (
+                pb::SessionConfig {
+                    on_miss: 9,
+                    ..session(pb::Config::default())
+                },
+                "on_miss",
+            ),
+            (
+                pb::SessionConfig {
+                    max_reroute_travel: Some(-1.0),
+                    ..session(pb::Config::default())
+                },
+                "max_reroute_travel",
             ),
             (
                 pb::SessionConfig {

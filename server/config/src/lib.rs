@@ -159,6 +159,23 @@ pub fn json_error(e: serde_path_to_error::Error<serde_json::Error>) -> ParamErro
     ParamError::new(field, e.into_inner().to_string())
 }
 
+/// What a pose goal's *miss* does: the box stalled short of the goal
+/// (> 2 cm away, no closer over a second) once its route had ended beside
+/// it, typically having passed the goal, which free pushing cannot bring
+/// it back to (docs/decisions/miss.md).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum OnMiss {
+    /// A new route from where the box stopped loops round to the goal
+    /// (at most twice a goal), while the new routes' length stays within
+    /// [`SessionSettings::max_reroute_travel`]; past that, stop.
+    #[default]
+    Reroute,
+    /// Stop where the box is, at the best pose reached, and say so: the
+    /// replies carry `goal_reached` false, the distance and the reason.
+    Stop,
+}
+
 /// Settings of one control session, beside its [`Config`].
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct SessionSettings {
@@ -173,7 +190,19 @@ pub struct SessionSettings {
     pub contact_tolerance: f64,
     /// Replies carry the planned trajectories. Default false.
     pub include_plan: bool,
+    /// What a pose goal's miss does. Default [`OnMiss::Reroute`].
+    pub on_miss: OnMiss,
+    /// The length of the new routes one pose goal may be given after
+    /// misses, m ([`OnMiss::Reroute`]): a reroute that would take them
+    /// beyond it stops instead, and says so. 0 never reroutes. Default
+    /// [`MAX_REROUTE_TRAVEL`]. Range [0, 1000].
+    pub max_reroute_travel: f64,
 }
+
+/// Default of [`SessionSettings::max_reroute_travel`], m: above the
+/// longest reroute measured on the bench's pose goals, so that the default
+/// keeps every measured recovery (docs/decisions/miss.md).
+pub const MAX_REROUTE_TRAVEL: f64 = 10.0;
 
 impl Default for SessionSettings {
     fn default() -> Self {
@@ -181,6 +210,8 @@ impl Default for SessionSettings {
             goal_tolerance: 0.05,
             contact_tolerance: 0.05,
             include_plan: false,
+            on_miss: OnMiss::Reroute,
+            max_reroute_travel: MAX_REROUTE_TRAVEL,
         }
     }
 }
@@ -189,7 +220,8 @@ impl SessionSettings {
     pub fn validate(&self) -> Result<(), ParamError> {
         use freepush_model::params::check_range;
         check_range("goal_tolerance", self.goal_tolerance, 0.001, 10.0)?;
-        check_range("contact_tolerance", self.contact_tolerance, 0.001, 1.0)
+        check_range("contact_tolerance", self.contact_tolerance, 0.001, 1.0)?;
+        check_range("max_reroute_travel", self.max_reroute_travel, 0.0, 1000.0)
     }
 }
 

@@ -413,6 +413,8 @@ proptest! {
         include_plan in any::<bool>(),
         goal_tolerance in field(),
         contact_tolerance in field(),
+        on_miss in -1i32..4,
+        max_reroute_travel in field(),
         name in prop_oneof![Just(String::new()), ".{0,20}", ".{190,260}"],
     ) {
         let s = pb::SessionConfig {
@@ -423,6 +425,8 @@ proptest! {
             contact_tolerance,
             session_name: name.clone(),
             path,
+            on_miss,
+            max_reroute_travel,
         };
         let defaults = ProtoDefaults::default();
         if let Ok(setup) = SessionSetup::from_proto(&s, &defaults) {

@@ -41,6 +41,13 @@ pub struct ScenarioOverDraws {
     pub time_ratio: Option<Spread>,
     pub final_error_m: Spread,
     pub reroutes: usize,
+    /// Box travel over the distance it had to go, over all draws.
+    pub travel_ratio: Spread,
+    /// Draws on which the goal was given up after a miss.
+    pub given_up: usize,
+    /// Path scenarios: the lateral RMSE and maximum, m, over the draws.
+    pub lateral_rmse_m: Option<Spread>,
+    pub lateral_max_m: Option<Spread>,
 }
 
 /// One plant, rows and mode over the draws: each scenario, and the row
@@ -100,6 +107,9 @@ pub fn over_draws(reports: &[ScenarioReport], summaries: &[RowSummary]) -> Vec<O
                         .map(|r| r.time_ratio)
                         .collect();
                     let errors: Vec<f64> = runs.iter().map(|r| r.final_error_m).collect();
+                    let of = |f: fn(&ScenarioReport) -> Option<f64>| {
+                        Spread::of(&runs.iter().filter_map(|r| f(r)).collect::<Vec<_>>())
+                    };
                     ScenarioOverDraws {
                         name: name.to_string(),
                         draws: runs.len(),
@@ -112,6 +122,10 @@ pub fn over_draws(reports: &[ScenarioReport], summaries: &[RowSummary]) -> Vec<O
                         time_ratio: Spread::of(&ratios),
                         final_error_m: Spread::of(&errors).expect("at least one run"),
                         reroutes: runs.iter().map(|r| r.reroutes).sum(),
+                        travel_ratio: of(|r| Some(r.travel_ratio)).expect("at least one run"),
+                        given_up: runs.iter().filter(|r| r.miss.is_some()).count(),
+                        lateral_rmse_m: of(|r| r.lateral_rmse_m),
+                        lateral_max_m: of(|r| r.lateral_max_m),
                     }
                 })
                 .collect();
@@ -168,21 +182,35 @@ pub fn print_table(groups: &[OverDraws]) {
             spread(g.max_time_ratio),
         );
         println!(
-            "  {:28} {:>7} {:>15} {:>15} {:>8}  missed on seeds",
-            "scenario", "reached", "ratio med/worst", "error med/worst", "reroutes"
+            "  {:28} {:>7} {:>15} {:>15} {:>8} {:>15} {:>8} {:>15} {:>15}  missed on seeds",
+            "scenario",
+            "reached",
+            "ratio med/worst",
+            "error med/worst",
+            "reroutes",
+            "travel med/wst",
+            "given_up",
+            "lat_rms med/wst",
+            "lat_max med/wst"
         );
+        let metres = |s: Option<Spread>| {
+            s.map_or("-".to_string(), |s| {
+                format!("{:.3} / {:.3}", s.median, s.worst)
+            })
+        };
         for s in &g.per_scenario {
             println!(
-                "  {:28} {:>3}/{:<3} {:>15} {:>15} {:>8}  {:?}",
+                "  {:28} {:>3}/{:<3} {:>15} {:>15} {:>8} {:>15} {:>8} {:>15} {:>15}  {:?}",
                 s.name,
                 s.reached,
                 s.draws,
                 spread(s.time_ratio),
-                format!(
-                    "{:.3} / {:.3}",
-                    s.final_error_m.median, s.final_error_m.worst
-                ),
+                metres(Some(s.final_error_m)),
                 s.reroutes,
+                spread(Some(s.travel_ratio)),
+                s.given_up,
+                metres(s.lateral_rmse_m),
+                metres(s.lateral_max_m),
                 s.missed_seeds
             );
         }

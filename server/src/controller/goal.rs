@@ -9,15 +9,21 @@
 //! round to the goal (at most [`super::tuning::RouteTuning::max_reroutes`] times). A path
 //! goal ([`super::Controller::set_path`]) is tracked as it is. The stall
 //! judgement ([`Stall`]) is on what is observed, not on the plan.
+//!
+//! Such a stall is a *miss*. What it does is the session's
+//! ([`MissRule`]): a new route while the new routes' length stays within
+//! `max_reroute_travel`, or a stop where the box is; a goal given up
+//! ([`Miss`]) stops the robot until the goal changes.
 
 use std::collections::VecDeque;
 use std::sync::Arc;
 
-use freepush_config::{BoxPath, PathFinish, PathStatus, PathTracker};
+use freepush_config::{BoxPath, OnMiss, PathFinish, PathStatus, PathTracker, SessionSettings};
 use freepush_model::state::ix;
 use freepush_model::State;
 
 use super::finish;
+use super::output::Miss;
 use super::tuning::{ControllerTuning, StallTuning};
 use crate::config::Config;
 
@@ -28,6 +34,33 @@ pub(super) enum Target {
     Terminal { goal: [f64; 3], distance: f64 },
     /// Along a path or a route, the box at `status` on it.
     Track(Tracking),
+}
+
+/// What a pose-goal step does: plan towards a target, or stop without a
+/// solve, the goal given up after a miss.
+#[derive(Debug, Clone)]
+pub(super) enum PoseStep {
+    Plan(Target),
+    GivenUp(Miss),
+}
+
+/// What a pose goal's miss does: the session's `on_miss` and
+/// `max_reroute_travel` ([`SessionSettings`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct MissRule {
+    pub on_miss: OnMiss,
+    /// The length of the new routes one goal may be given, m.
+    pub max_reroute_travel: f64,
+}
+
+impl Default for MissRule {
+    fn default() -> Self {
+        let s = SessionSettings::default();
+        Self {
+            on_miss: s.on_miss,
+            max_reroute_travel: s.max_reroute_travel,
+        }
+    }
 }
 
 /// A tracking step's path and where the box is on it.
@@ -83,6 +116,8 @@ enum Route {
     /// the goal. Decided once per goal, so the problem is not switched back
     /// and forth.
     Terminal,
+    /// Given up after a miss: the robot stops until the goal changes.
+    Missed(Miss),
 }
 
 /// The goal a controller is given and its progress: the path of path
@@ -96,6 +131,8 @@ pub(super) struct Goals {
     route: Route,
     /// New routes given to `route_goal` after a stall.
     reroutes: u32,
+    /// Their length in all, m.
+    reroute_travel: f64,
 }
 
 impl Goals {
@@ -105,7 +142,14 @@ impl Goals {
             route_goal: None,
             route: Route::Unplanned,
             reroutes: 0,
+            reroute_travel: 0.0,
         }
+    }
+
+    /// New routes the routed pose goal has been given after misses, and
+    /// their length in all, m.
+    pub(super) fn reroutes(&self) -> (u32, f64) {
+        (self.reroutes, self.reroute_travel)
     }
 
     pub(super) fn set_path(&mut self, path: Option<Arc<BoxPath>>) {
@@ -128,6 +172,7 @@ impl Goals {
         self.route_goal = None;
         self.route = Route::Unplanned;
         self.reroutes = 0;
+        self.reroute_travel = 0.0;
     }
 
     /// A path step's target: the box at `object` on the path; `None`
@@ -155,13 +200,14 @@ impl Goals {
         if moved {
             self.route = Route::Unplanned;
             self.reroutes = 0;
+            self.reroute_travel = 0.0;
         }
         moved
     }
 
     /// A routed pose goal's target from `state` (the box at `object`), the
-    /// box `stalled` so far: the route, or the terminal cost. A reroute
-    /// (`Tracking::rerouted`) needs the plan forgotten.
+    /// box `stalled` so far: the route, the terminal cost, or a stop after a
+    /// miss. A reroute (`Tracking::rerouted`) needs the plan forgotten.
     pub(super) fn route_target(
         &mut self,
         state: &State,
@@ -169,29 +215,48 @@ impl Goals {
         goal: [f64; 3],
         stalled: bool,
         context: &RouteContext,
-    ) -> Target {
+    ) -> PoseStep {
         let RouteContext {
             config,
             tuning,
             goal_tolerance,
+            miss,
         } = *context;
         let mut rerouted = false;
         if matches!(self.route, Route::Unplanned) {
             self.route = plan_route(config, tuning, state, object, goal);
-        } else if matches!(self.route, Route::Terminal)
-            && stalled
-            && self.reroutes < tuning.route.max_reroutes
-        {
-            // The box stalled under the terminal cost (it passed beside the
-            // goal and ran on, or the terminal cost parks it): a new route
-            // from where it is loops round to the goal. The count holds
-            // also when none is drawn, so the check is not made every step.
-            self.reroutes += 1;
-            let route = plan_route(config, tuning, state, object, goal);
-            if matches!(route, Route::Following { .. }) {
-                rerouted = true;
-                self.route = route;
+        } else if matches!(self.route, Route::Terminal) && stalled {
+            // A miss: the box stalled under the terminal cost (it passed
+            // beside the goal and ran on, or the terminal cost parks it).
+            match miss.on_miss {
+                OnMiss::Stop => self.route = Route::Missed(Miss::Stopped),
+                OnMiss::Reroute if self.reroutes >= tuning.route.max_reroutes => {
+                    self.route = Route::Missed(Miss::ReroutesExhausted);
+                }
+                OnMiss::Reroute => {
+                    // A new route from where the box is loops round to the
+                    // goal, if its length fits. The count holds also when
+                    // none is drawn, so the check is not made every step.
+                    let route = plan_route(config, tuning, state, object, goal);
+                    match &route {
+                        Route::Following { path, .. }
+                            if self.reroute_travel + path.length() > miss.max_reroute_travel =>
+                        {
+                            self.route = Route::Missed(Miss::TravelLimit);
+                        }
+                        Route::Following { path, .. } => {
+                            self.reroutes += 1;
+                            self.reroute_travel += path.length();
+                            rerouted = true;
+                            self.route = route;
+                        }
+                        _ => self.reroutes += 1,
+                    }
+                }
             }
+        }
+        if let Route::Missed(miss) = self.route {
+            return PoseStep::GivenUp(miss);
         }
         let terminal = Target::Terminal {
             goal,
@@ -204,7 +269,7 @@ impl Goals {
             swung,
         } = &mut self.route
         else {
-            return terminal;
+            return PoseStep::Plan(terminal);
         };
         let status = tracker.observe(path, [object[0], object[1]]);
         if finish::route_ended(status, *tight, &tuning.route, &tuning.tight_turn) {
@@ -212,7 +277,7 @@ impl Goals {
             // goal (it passed beside it), or has swung wide of a tight turn:
             // the terminal cost finishes.
             self.route = Route::Terminal;
-            return terminal;
+            return PoseStep::Plan(terminal);
         }
         let (approach, calm) = finish::approach(
             config.mpc.route_approach_length,
@@ -222,7 +287,7 @@ impl Goals {
             &tuning.calm,
         );
         *swung = !calm;
-        Target::Track(Tracking {
+        PoseStep::Plan(Target::Track(Tracking {
             path: path.clone(),
             status,
             weight: config.mpc.route_weight,
@@ -232,7 +297,7 @@ impl Goals {
                 slow: finish::slow(status, goal_tolerance, &tuning.slow_finish),
             }),
             rerouted,
-        })
+        }))
     }
 }
 
@@ -242,6 +307,7 @@ pub(super) struct RouteContext<'a> {
     pub config: &'a Config,
     pub tuning: &'a ControllerTuning,
     pub goal_tolerance: f64,
+    pub miss: MissRule,
 }
 
 /// How a pose goal is planned from `state` (the box at `object`): a route
@@ -386,33 +452,91 @@ mod tests {
         assert!(!tight);
     }
 
-    #[test]
-    fn a_stalled_terminal_goal_is_rerouted_at_most_max_reroutes_times() {
+    /// A goal 1.5 m ahead and 0.5 m to the left, its route ended beside
+    /// it (the terminal cost), at most one new route.
+    fn missed() -> (Config, ControllerTuning, State, [f64; 3], [f64; 3], Goals) {
         let config = Config::default();
         let mut tuning = ControllerTuning::default();
         tuning.route.max_reroutes = 1;
-        let context = RouteContext {
-            config: &config,
-            tuning: &tuning,
-            goal_tolerance: 0.05,
-        };
         let state = [0.0; freepush_model::NX];
         let object = config.model().object_pose(&state);
         let goal = [object[0] + 1.5, object[1] + 0.5, 0.0];
         let mut g = Goals::new();
         g.route_goal_moved(goal, &tuning);
         g.route = Route::Terminal;
+        (config, tuning, state, object, goal, g)
+    }
+
+    #[test]
+    fn a_stalled_terminal_goal_is_rerouted_at_most_max_reroutes_times_then_given_up() {
+        let rule = MissRule::default();
+        let (config, tuning, state, object, goal, mut g) = missed();
+        let context = RouteContext {
+            config: &config,
+            tuning: &tuning,
+            goal_tolerance: 0.05,
+            miss: rule,
+        };
         // Not stalled: the terminal cost stays.
         let t = g.route_target(&state, object, goal, false, &context);
-        assert!(matches!(t, Target::Terminal { .. }));
-        // Stalled: one new route, then no more.
+        assert!(matches!(t, PoseStep::Plan(Target::Terminal { .. })));
+        // Stalled: one new route, its length counted.
         let t = g.route_target(&state, object, goal, true, &context);
-        assert!(matches!(t, Target::Track(Tracking { rerouted: true, .. })));
+        let PoseStep::Plan(Target::Track(Tracking {
+            rerouted: true,
+            path,
+            ..
+        })) = t
+        else {
+            panic!("a new route, got {t:?}");
+        };
+        assert_eq!(g.reroutes(), (1, path.length()));
+        assert!(path.length() > 1.5 && path.length() < rule.max_reroute_travel);
+        // Stalled again: no more routes; the goal is given up and stays so.
         g.route = Route::Terminal;
-        let t = g.route_target(&state, object, goal, true, &context);
-        assert!(matches!(t, Target::Terminal { .. }));
+        for stalled in [true, false] {
+            let t = g.route_target(&state, object, goal, stalled, &context);
+            assert!(
+                matches!(t, PoseStep::GivenUp(Miss::ReroutesExhausted)),
+                "{t:?}"
+            );
+        }
         // A moved goal starts again.
         assert!(g.route_goal_moved([goal[0] + 0.5, goal[1], 0.0], &tuning));
-        assert_eq!(g.reroutes, 0);
+        assert_eq!(g.reroutes(), (0, 0.0));
+        let t = g.route_target(&state, object, goal, false, &context);
+        assert!(matches!(t, PoseStep::Plan(Target::Track(_))), "{t:?}");
+    }
+
+    #[test]
+    fn a_miss_stops_when_the_session_says_so_or_its_route_would_be_too_long() {
+        let stop = MissRule {
+            on_miss: OnMiss::Stop,
+            ..MissRule::default()
+        };
+        let short = MissRule {
+            max_reroute_travel: 1.0,
+            ..MissRule::default()
+        };
+        for (rule, expected) in [(stop, Miss::Stopped), (short, Miss::TravelLimit)] {
+            let (config, tuning, state, object, goal, mut g) = missed();
+            let context = RouteContext {
+                config: &config,
+                tuning: &tuning,
+                goal_tolerance: 0.05,
+                miss: rule,
+            };
+            let t = g.route_target(&state, object, goal, false, &context);
+            assert!(
+                matches!(t, PoseStep::Plan(Target::Terminal { .. })),
+                "{t:?}"
+            );
+            let t = g.route_target(&state, object, goal, true, &context);
+            assert!(
+                matches!(t, PoseStep::GivenUp(miss) if miss == expected),
+                "{rule:?}: {t:?}"
+            );
+            assert_eq!(g.reroutes(), (0, 0.0), "no route was given");
+        }
     }
 }

@@ -37,8 +37,9 @@ pub mod tuning;
 #[cfg(test)]
 mod tests;
 
-use goal::{Goals, RouteContext, Stall, Target};
-pub use output::{Adjustment, Command, CommandSource, Plan, StepOutput};
+pub use goal::MissRule;
+use goal::{Goals, PoseStep, RouteContext, Stall, Target};
+pub use output::{Adjustment, Command, CommandSource, Miss, Plan, StepOutput};
 use solve::{Solve, SolveInput};
 pub use tuning::ControllerTuning;
 
@@ -99,6 +100,8 @@ pub struct Controller {
     /// Object distance to the goal that counts as reached, m
     /// ([`Controller::set_goal_tolerance`]).
     goal_tolerance: f64,
+    /// What a pose goal's miss does ([`Controller::set_miss_rule`]).
+    miss: MissRule,
 }
 
 impl Controller {
@@ -117,6 +120,7 @@ impl Controller {
             goals: Goals::new(),
             stall: Stall::default(),
             goal_tolerance: freepush_config::SessionSettings::default().goal_tolerance,
+            miss: MissRule::default(),
             config,
             tuning,
             options,
@@ -127,8 +131,16 @@ impl Controller {
     /// `[x, y, θ]` and return the command to send now.
     pub fn step(&mut self, state: &State, goal: [f64; 3]) -> Result<StepOutput, ControllerError> {
         self.observer.observe_delay(state);
-        let target = self.pose_target(state, goal);
-        let out = self.plan(state, target)?;
+        let mut out = match self.pose_target(state, goal) {
+            PoseStep::GivenUp(miss) => {
+                // Given up: a stop, without a solve (its status is not read).
+                let mut out = StepOutput::stop(freepush_ipopt::Status::Converged);
+                out.miss = Some(miss);
+                out
+            }
+            PoseStep::Plan(target) => self.plan(state, target)?,
+        };
+        (out.reroutes, out.reroute_travel) = self.goals.reroutes();
         Ok(self.sent(out))
     }
 
@@ -163,9 +175,10 @@ impl Controller {
         self.sent(out)
     }
 
-    /// The goal stage of a pose-goal step: along its route, or the
-    /// terminal cost (a moved goal or a new route forgets the plan).
-    fn pose_target(&mut self, state: &State, goal: [f64; 3]) -> Target {
+    /// The goal stage of a pose-goal step: along its route, the terminal
+    /// cost (a moved goal or a new route forgets the plan), or a stop after
+    /// a miss.
+    fn pose_target(&mut self, state: &State, goal: [f64; 3]) -> PoseStep {
         let object = self.solve.problem().model().object_pose(state);
         if self.config.mpc.route_speed > 0.0 {
             if self.goals.route_goal_moved(goal, &self.tuning) {
@@ -175,20 +188,21 @@ impl Controller {
                 config: &self.config,
                 tuning: &self.tuning,
                 goal_tolerance: self.goal_tolerance,
+                miss: self.miss,
             };
             let stalled = self.stall.stalled();
             let target = self
                 .goals
                 .route_target(state, object, goal, stalled, &context);
-            if matches!(target, Target::Track(ref t) if t.rerouted) {
+            if matches!(target, PoseStep::Plan(Target::Track(ref t)) if t.rerouted) {
                 self.forget_solution();
             }
             target
         } else {
-            Target::Terminal {
+            PoseStep::Plan(Target::Terminal {
                 goal,
                 distance: (goal[0] - object[0]).hypot(goal[1] - object[1]),
-            }
+            })
         }
     }
 
@@ -364,6 +378,25 @@ impl Controller {
     /// The object distance to the goal that counts as reached, m.
     pub fn goal_tolerance(&self) -> f64 {
         self.goal_tolerance
+    }
+
+    /// Sets what a pose goal's miss does (the session's `on_miss` and
+    /// `max_reroute_travel`; by default their defaults).
+    pub fn set_miss_rule(&mut self, rule: MissRule) -> Result<(), ControllerError> {
+        // The session settings' own range.
+        freepush_config::SessionSettings {
+            on_miss: rule.on_miss,
+            max_reroute_travel: rule.max_reroute_travel,
+            ..Default::default()
+        }
+        .validate()?;
+        self.miss = rule;
+        Ok(())
+    }
+
+    /// What a pose goal's miss does.
+    pub fn miss_rule(&self) -> MissRule {
+        self.miss
     }
 
     /// Changes the per-step wall-clock deadline, ms (must be > 0).

@@ -26,6 +26,31 @@ pub enum CommandSource {
     Stop,
 }
 
+/// Why a pose goal was given up after a miss
+/// ([`freepush_config::OnMiss`]); the robot stops where the box is.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Miss {
+    /// A miss, and the session's `on_miss` is `stop`.
+    Stopped,
+    /// A miss whose new route would have taken the goal's new routes
+    /// beyond the session's `max_reroute_travel`.
+    TravelLimit,
+    /// A miss after the goal's last new route
+    /// ([`super::tuning::RouteTuning::max_reroutes`]).
+    ReroutesExhausted,
+}
+
+impl Miss {
+    /// The snake-case name (`travel_limit`), as in the bench's JSON.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Miss::Stopped => "stopped",
+            Miss::TravelLimit => "travel_limit",
+            Miss::ReroutesExhausted => "reroutes_exhausted",
+        }
+    }
+}
+
 /// A measured state component that was outside the OCP's bounds and was
 /// moved onto them before planning.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -68,6 +93,13 @@ pub struct StepOutput {
     /// Whether this step gave its pose goal a new route because the box had
     /// stalled under the terminal cost (at most twice a goal).
     pub rerouted: bool,
+    /// Pose goals: the new routes given to the goal so far, and their
+    /// length in all, m (0 and 0 for paths).
+    pub reroutes: u32,
+    pub reroute_travel: f64,
+    /// The goal was given up: why. The command is a stop, made without a
+    /// solve (`solves` 0; `status` then means nothing).
+    pub miss: Option<Miss>,
     /// Whether this step had no warm start and began from a template of an
     /// earlier cold start ([`crate::template`]) instead of a rollout.
     pub templated: bool,
@@ -104,6 +136,9 @@ impl StepOutput {
             restarted: false,
             stalled: false,
             rerouted: false,
+            reroutes: 0,
+            reroute_travel: 0.0,
+            miss: None,
             templated: false,
             solve_time: Duration::ZERO,
             deadline_missed: false,

@@ -9,7 +9,7 @@ use freepush_proto::v1 as pb;
 use tonic::Code;
 use tonic_types::{ErrorDetails, StatusExt};
 
-use crate::controller::{CommandSource, Plan};
+use crate::controller::{CommandSource, Miss, Plan};
 use crate::Status as SolverStatus;
 
 /// A refused field as the gRPC status a client gets: `INVALID_ARGUMENT`,
@@ -33,6 +33,14 @@ pub fn solve_status(s: SolverStatus) -> pb::SolveStatus {
         SolverStatus::Truncated => pb::SolveStatus::Truncated,
         SolverStatus::Infeasible => pb::SolveStatus::Infeasible,
         SolverStatus::Failed => pb::SolveStatus::Failed,
+    }
+}
+
+pub fn miss_reason(m: Miss) -> pb::MissReason {
+    match m {
+        Miss::Stopped => pb::MissReason::Stopped,
+        Miss::TravelLimit => pb::MissReason::TravelLimit,
+        Miss::ReroutesExhausted => pb::MissReason::ReroutesExhausted,
     }
 }
 

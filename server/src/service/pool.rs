@@ -685,7 +685,7 @@ impl Pool {
         self: &Arc<Self>,
         session: u64,
         config: freepush_proto::v1::Config,
-        goal_tolerance: f64,
+        settings: &freepush_config::SessionSettings,
     ) -> Result<Pin, WorkerError> {
         let budget_ms = session_budget_ms(&config);
         let slot = {
@@ -705,7 +705,7 @@ impl Pool {
             lock(&slot.queue).open(session, budget_ms, load);
             slot
         };
-        self.pin(slot, session, config, Some(goal_tolerance)).await
+        self.pin(slot, session, config, Some(settings)).await
     }
 
     /// Opens `session` on worker `index` whatever its load (the start-up
@@ -729,13 +729,14 @@ impl Pool {
     }
 
     /// Pins `session`, already booked on `slot`'s queue, and opens its
-    /// controller there (with the session's goal tolerance, if given).
+    /// controller there (with the session's goal tolerance and miss rule,
+    /// if given).
     async fn pin(
         self: &Arc<Self>,
         slot: Arc<Slot>,
         session: u64,
         config: freepush_proto::v1::Config,
-        goal_tolerance: Option<f64>,
+        settings: Option<&freepush_config::SessionSettings>,
     ) -> Result<Pin, WorkerError> {
         let (generation, pid) = match lock(&slot.live).as_ref() {
             Some(l) => (l.generation, l.pid),
@@ -753,7 +754,11 @@ impl Pool {
             .call(request::Body::Open(wire::Open {
                 session,
                 config: Some(config),
-                goal_tolerance,
+                goal_tolerance: settings.map(|s| s.goal_tolerance),
+                on_miss: settings.map_or(0, |s| {
+                    freepush_config::convert::on_miss_to_proto(s.on_miss) as i32
+                }),
+                max_reroute_travel: settings.map(|s| s.max_reroute_travel),
             }))
             .await?
         {
@@ -1233,6 +1238,7 @@ mod tests {
             session,
             config: None,
             goal_tolerance: None,
+            ..Default::default()
         })
     }
 

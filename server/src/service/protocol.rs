@@ -65,6 +65,12 @@ pub struct Open {
     /// The session's goal tolerance, m (unset: the default).
     #[prost(double, optional, tag = "3")]
     pub goal_tolerance: Option<f64>,
+    /// The session's `on_miss` (a `pb::OnMiss`; unspecified: the default).
+    #[prost(int32, tag = "4")]
+    pub on_miss: i32,
+    /// The session's `max_reroute_travel`, m (unset: the default).
+    #[prost(double, optional, tag = "5")]
+    pub max_reroute_travel: Option<f64>,
 }
 
 #[derive(Clone, PartialEq, prost::Message)]
@@ -147,6 +153,9 @@ pub struct Response {
 }
 
 pub mod response {
+    // Nearly every answer is a `StepResult`; boxing it would only add an
+    // allocation per step to keep the rare small answers small.
+    #[allow(clippy::large_enum_variant)]
     #[derive(Clone, PartialEq, prost::Oneof)]
     pub enum Body {
         #[prost(message, tag = "2")]
@@ -236,6 +245,14 @@ pub struct StepResult {
     /// core (the start-up calibration prices steps by it).
     #[prost(uint64, tag = "19")]
     pub cpu_time_ns: u64,
+    /// The pose goal was given up after a miss (a `pb::MissReason`; none: 0).
+    #[prost(int32, tag = "20")]
+    pub miss: i32,
+    /// New routes the pose goal has been given, and their length, m.
+    #[prost(uint32, tag = "21")]
+    pub reroutes: u32,
+    #[prost(double, tag = "22")]
+    pub reroute_travel: f64,
 }
 
 /// The calling thread's CPU time (`CLOCK_THREAD_CPUTIME_ID`), ns.

@@ -234,8 +234,7 @@ pub async fn run(
 
     let id = NEXT_SESSION.fetch_add(1, Ordering::Relaxed);
     let config = convert::config_to_proto(&setup.config);
-    let tolerance = setup.settings.goal_tolerance;
-    let mut pin = match ctx.pool.open_session(id, config, tolerance).await {
+    let mut pin = match ctx.pool.open_session(id, config, &setup.settings).await {
         Ok(p) => p,
         Err(e @ super::pool::WorkerError::AtCapacity(_)) => {
             ctx.stats.session_refused_at_capacity();
@@ -542,7 +541,7 @@ fn micros(d: Duration) -> u64 {
 /// The stats record of a reply that ran the solver (its transport overhead
 /// was recorded with the call).
 fn reply_record(reply: &pb::ControlReply, server_time: Duration) -> Option<StepRecord> {
-    if reply.contact_lost || reply.goal_reached {
+    if reply.contact_lost || reply.goal_reached || reply.miss != pb::MissReason::None as i32 {
         return None;
     }
     Some(StepRecord {
@@ -661,6 +660,18 @@ async fn answer(
     reply.push_force = r.push_force;
     reply.stalled = r.stalled;
     reply.rerouted = r.rerouted;
+    reply.miss = r.miss;
+    reply.reroutes = r.reroutes;
+    reply.reroute_travel = r.reroute_travel;
+    if target.path.is_none() {
+        ctx.stats.pose_goal(
+            id,
+            target.version,
+            r.reroutes,
+            r.reroute_travel,
+            r.miss != 0,
+        );
+    }
     reply.friction_mu_estimate = r.friction_mu_estimate;
     reply.delay_periods = r.delay_periods;
     reply.adjusted_fields = r.adjustments.into_iter().map(|a| a.field).collect();

@@ -105,6 +105,31 @@ struct SessionEntry {
     caller: String,
     worker: u32,
     counters: Counters,
+    misses: Misses,
+}
+
+/// A session's new routes and goals given up ([`Stats::pose_goal`]).
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+struct Misses {
+    reroutes: u64,
+    reroute_travel: f64,
+    given_up: u64,
+    /// The goal (its version) last reported, its new routes and their
+    /// length so far, and whether it has been given up.
+    goal: Option<(u64, u32, f64, bool)>,
+}
+
+impl Misses {
+    fn record(&mut self, version: u64, reroutes: u32, travel: f64, given_up: bool) {
+        let (before, before_travel, before_given_up) = match self.goal {
+            Some((v, r, t, g)) if v == version => (r, t, g),
+            _ => (0, 0.0, false),
+        };
+        self.reroutes += u64::from(reroutes.saturating_sub(before));
+        self.reroute_travel += (travel - before_travel).max(0.0);
+        self.given_up += u64::from(given_up && !before_given_up);
+        self.goal = Some((version, reroutes, travel, given_up));
+    }
 }
 
 struct Inner {
@@ -170,6 +195,7 @@ impl Stats {
                 caller: caller.to_string(),
                 worker: worker as u32,
                 counters: Counters::new(),
+                misses: Misses::default(),
             },
         );
     }
@@ -192,6 +218,15 @@ impl Stats {
         s.server.record(r);
         if let Some(e) = session.and_then(|id| s.sessions.get_mut(&id)) {
             e.counters.record(r);
+        }
+    }
+
+    /// A pose-goal step of session `id` answered by its worker: its goal
+    /// (`version`), the goal's new routes and their length so far, m, and
+    /// whether the goal is given up. The session's counts add what is new.
+    pub fn pose_goal(&self, id: u64, version: u64, reroutes: u32, travel: f64, given_up: bool) {
+        if let Some(e) = lock(&self.inner).sessions.get_mut(&id) {
+            e.misses.record(version, reroutes, travel, given_up);
         }
     }
 
@@ -269,6 +304,9 @@ impl Stats {
                     demand: demand(*id).0,
                     demand_measured: demand(*id).1,
                     caller: e.caller.clone(),
+                    reroutes: e.misses.reroutes,
+                    reroute_travel: e.misses.reroute_travel,
+                    misses: e.misses.given_up,
                 })
                 .collect(),
             workers: workers
@@ -462,6 +500,24 @@ fn histogram_text(out: &mut String, name: &str, help: &str, l: &Latency, buckets
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_session_counts_each_new_route_and_each_goal_given_up_once() {
+        let mut m = Misses::default();
+        // Goal 0: repeated reports of one reroute of 4 m, then a second of 3 m.
+        m.record(0, 0, 0.0, false);
+        m.record(0, 1, 4.0, false);
+        m.record(0, 1, 4.0, false);
+        m.record(0, 2, 7.0, false);
+        // Goal 1: given up on its first miss, reported on every later step.
+        m.record(1, 0, 0.0, true);
+        m.record(1, 0, 0.0, true);
+        // Goal 2: one reroute, then given up.
+        m.record(2, 1, 2.5, false);
+        m.record(2, 1, 2.5, true);
+        assert_eq!((m.reroutes, m.given_up), (3, 2));
+        assert!((m.reroute_travel - 9.5).abs() < 1e-12, "{m:?}");
+    }
 
     #[test]
     fn server_and_session_books() {

@@ -14,11 +14,14 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::Instant;
 
+use freepush_proto::v1 as pb;
 use prost::Message;
 
 use super::protocol::{self as wire, request, response, FailureKind};
 use crate::cli::CliError;
-use crate::controller::{Command, CommandSource, Controller, StepOutput};
+use crate::controller::{
+    Command, CommandSource, Controller, ControllerError, MissRule, StepOutput,
+};
 use crate::template::Templates;
 use crate::Config;
 
@@ -91,7 +94,12 @@ fn step_result(out: &StepOutput, include_plan: bool) -> wire::StepResult {
         v: out.command.v,
         omega: out.command.omega,
         source: convert::command_source(out.source) as i32,
-        status: convert::solve_status(out.status) as i32,
+        // A goal given up is answered without a solve.
+        status: if out.miss.is_some() {
+            pb::SolveStatus::Unspecified
+        } else {
+            convert::solve_status(out.status)
+        } as i32,
         iterations: out.iterations,
         solves: out.solves,
         solve_time_ns: u64::try_from(out.solve_time.as_nanos()).unwrap_or(u64::MAX),
@@ -111,6 +119,9 @@ fn step_result(out: &StepOutput, include_plan: bool) -> wire::StepResult {
         handle_time_ns: 0,
         stalled: out.stalled,
         rerouted: out.rerouted,
+        miss: out.miss.map_or(pb::MissReason::None, convert::miss_reason) as i32,
+        reroutes: out.reroutes,
+        reroute_travel: out.reroute_travel,
         friction_mu_estimate: out.friction_mu.unwrap_or(0.0),
         delay_periods: out.delay_periods as u32,
         ahead: Vec::new(),
@@ -202,6 +213,21 @@ impl Worker {
                     field: "goal_tolerance".into(),
                 })?;
         }
+        let invalid = |e: freepush_config::ParamError| wire::Failure {
+            kind: FailureKind::InvalidArgument as i32,
+            message: e.to_string(),
+            field: e.field.clone(),
+        };
+        let rule = MissRule {
+            on_miss: freepush_config::convert::on_miss(o.on_miss).map_err(invalid)?,
+            max_reroute_travel: o
+                .max_reroute_travel
+                .unwrap_or(MissRule::default().max_reroute_travel),
+        };
+        controller.set_miss_rule(rule).map_err(|e| match e {
+            ControllerError::Config(e) => invalid(e),
+            e => failure(FailureKind::Internal, e.to_string()),
+        })?;
         if let Some(i) = self.templates.iter().position(|(c, _)| *c == key) {
             controller.share_templates(self.templates.remove(i).1);
         } else if self.templates.len() == TEMPLATE_CONFIGS {
@@ -510,6 +536,7 @@ mod tests {
             session: 1,
             config: Some(config.to_proto()),
             goal_tolerance: None,
+            ..Default::default()
         })
         .unwrap();
         w
@@ -562,6 +589,7 @@ mod tests {
                 session,
                 config: Some(config.to_proto()),
                 goal_tolerance: None,
+                ..Default::default()
             })
             .unwrap();
         }
@@ -576,6 +604,7 @@ mod tests {
             session,
             config: Some(Config::default().to_proto()),
             goal_tolerance,
+            ..Default::default()
         };
         w.open(open(1, Some(0.03))).unwrap();
         w.open(open(2, None)).unwrap();
@@ -585,6 +614,36 @@ mod tests {
         let e = w.open(open(3, Some(0.0))).unwrap_err();
         assert_eq!(e.field, "goal_tolerance");
         assert_eq!(e.kind, FailureKind::InvalidArgument as i32);
+        assert!(!w.sessions.contains_key(&3));
+    }
+
+    #[test]
+    fn a_session_opens_with_its_miss_rule() {
+        let mut w = Worker::default();
+        let open = |session, on_miss, max_reroute_travel| wire::Open {
+            session,
+            config: Some(Config::default().to_proto()),
+            on_miss,
+            max_reroute_travel,
+            ..Default::default()
+        };
+        w.open(open(1, pb::OnMiss::Stop as i32, Some(2.0))).unwrap();
+        w.open(open(2, 0, None)).unwrap();
+        assert_eq!(
+            w.sessions[&1].miss_rule(),
+            MissRule {
+                on_miss: freepush_config::OnMiss::Stop,
+                max_reroute_travel: 2.0
+            }
+        );
+        assert_eq!(w.sessions[&2].miss_rule(), MissRule::default());
+        for (on_miss, travel, field) in
+            [(7, None, "on_miss"), (0, Some(-1.0), "max_reroute_travel")]
+        {
+            let e = w.open(open(3, on_miss, travel)).unwrap_err();
+            assert_eq!(e.field, field);
+            assert_eq!(e.kind, FailureKind::InvalidArgument as i32);
+        }
         assert!(!w.sessions.contains_key(&3));
     }
 }

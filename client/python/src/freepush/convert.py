@@ -383,8 +383,11 @@ def session_config(
     ``robot``/``object``/``mpc``/``adaptation`` sections (and ``goal``). ``options`` are the
     other ``SessionConfig`` fields: ``goal_tolerance`` (m, default 0.05),
     ``contact_tolerance`` (m, default 0.05), ``include_plan`` (replies carry
-    the planned trajectories), ``session_name`` (free text for the server's
-    logs and stats); unknown names are refused.
+    the planned trajectories), ``on_miss`` (what a pose goal's miss does:
+    ``"reroute"``, the default, or ``"stop"``), ``max_reroute_travel`` (m,
+    default 10: the length of the new routes one goal may be given),
+    ``session_name`` (free text for the server's logs and stats); unknown
+    names are refused.
     """
     if isinstance(config, pb.SessionConfig):
         message = pb.SessionConfig()
