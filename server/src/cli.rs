@@ -586,6 +586,7 @@ fn select_scenarios(config: &Config, names: &[String]) -> Result<Vec<Scenario>, 
     }
     // Goals between the reference distances only when named.
     all.extend(Scenario::between(&model));
+    all.extend(Scenario::tight_paths(&model));
     names
         .iter()
         .map(|n| {

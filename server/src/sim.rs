@@ -33,6 +33,13 @@ pub struct Scenario {
 /// Desired box speed of the path scenarios, m/s.
 pub const PATH_SPEED: f64 = freepush_config::path::DEFAULT_PATH_SPEED;
 
+/// Radius of the tight paths' arcs, m ([`Scenario::tight_paths`]): the
+/// tightest issue 30 asks paths to be followed round.
+pub const TIGHT_RADIUS: f64 = 0.5;
+
+/// Length of the straights before and after the tight paths' arcs, m.
+pub const TIGHT_STRAIGHT: f64 = 0.3;
+
 impl Scenario {
     /// A goal `distance` away from the object's start pose at `bearing_deg`
     /// (positive to the left) in the object's own frame; robot at the
@@ -98,6 +105,28 @@ impl Scenario {
         vec![
             Self::along("s_curve", model, |p| Shape::SCurve.points(p)),
             Self::along("quarter_circle", model, |p| Shape::QuarterCircle.points(p)),
+        ]
+    }
+
+    /// Tight paths, run only when named (`bench --scenario tight_s`):
+    /// `tight_s`, a slalom of three arcs of radius 0.5 m, left, right,
+    /// left, 0.75 m each (the curvature changes sign every 0.75 m), and
+    /// `tight_turn`, a quarter circle of radius 0.5 m, each between
+    /// straights of 0.3 m, at [`PATH_SPEED`].
+    pub fn tight_paths(model: &Model) -> Vec<Scenario> {
+        let (k, arc) = (1.0 / TIGHT_RADIUS, 0.75);
+        let quarter = TIGHT_RADIUS * std::f64::consts::FRAC_PI_2;
+        let slalom = [
+            (0.0, TIGHT_STRAIGHT),
+            (k, arc),
+            (-k, arc),
+            (k, arc),
+            (0.0, TIGHT_STRAIGHT),
+        ];
+        let turn = [(0.0, TIGHT_STRAIGHT), (k, quarter), (0.0, TIGHT_STRAIGHT)];
+        vec![
+            Self::along("tight_s", model, move |p| BoxPath::along_arcs(p, &slalom)),
+            Self::along("tight_turn", model, move |p| BoxPath::along_arcs(p, &turn)),
         ]
     }
 

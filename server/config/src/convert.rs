@@ -508,7 +508,27 @@ pub fn path_from_proto(p: &pb::Path, config: &Config) -> Result<BoxPath, ParamEr
         Err(_) => return Err(unknown_enum("finish", p.finish)),
     };
     let end_theta = p.points.last().and_then(|w| w.theta);
-    BoxPath::new(points, end_theta, speed, finish)
+    let path = BoxPath::new(points, end_theta, speed, finish)?;
+    // A bend the robot cannot carry the box round at all is refused; one
+    // it could only turn at less than this speed is slowed there by the
+    // controller (docs/decisions/paths.md).
+    let lever = config.push_lever();
+    let bend = path.tightest_bend(lever);
+    let limit = config.tightest_pushable_curvature();
+    if bend.curvature > limit {
+        return Err(ParamError::new(
+            "points",
+            format!(
+                "the path bends to a radius of {:.3} m at {:.2} m along it (judged over \
+                 {lever:.3} m, the push's lever): tighter than the {:.3} m the robot can push \
+                 the box round (lever / tan(mpc.phi_max_deg)); smooth the bend",
+                1.0 / bend.curvature,
+                bend.at,
+                1.0 / limit
+            ),
+        ));
+    }
+    Ok(path)
 }
 
 /// The canonical message of a checked path (how it reaches the workers).
@@ -1812,6 +1832,33 @@ mod tests {
             path: Some(p),
             ..Default::default()
         }
+    }
+
+    #[test]
+    fn a_path_bending_tighter_than_the_robot_can_push_round_is_refused() {
+        let config = Config::default();
+        // lever 0.463 m, φ_max 60°: 0.267 m.
+        let radius = 1.0 / config.tightest_pushable_curvature();
+        assert!((radius - 0.463 / 3f64.sqrt()).abs() < 1e-3, "{radius}");
+        let arc = |r: f64| pb::Path {
+            points: crate::path::BoxPath::along_arcs(
+                [0.0, 0.0, 0.0],
+                &[(0.0, 0.5), (1.0 / r, 1.0)],
+            )
+            .iter()
+            .map(|p| pb::Waypoint {
+                x: p[0],
+                y: p[1],
+                theta: None,
+            })
+            .collect(),
+            ..Default::default()
+        };
+        assert!(path(&arc(0.5), &config).is_ok());
+        assert!(path(&arc(1.1 * radius), &config).is_ok());
+        let e = path(&arc(0.9 * radius), &config).unwrap_err();
+        assert_eq!(e.field, "path.points");
+        assert!(e.reason.contains("bends to a radius of 0.24"), "{e}");
     }
 
     #[test]

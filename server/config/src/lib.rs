@@ -107,6 +107,22 @@ impl Config {
         self.object.width / 2.0 - self.mpc.d_margin
     }
 
+    /// The lever of the push, m: robot centre to box centre along the
+    /// pushing direction (`robot.radius + object.depth / 2`). Paths'
+    /// bends are judged over it ([`Config::tightest_pushable_curvature`]).
+    pub fn push_lever(&self) -> f64 {
+        self.robot.radius + self.object.depth / 2.0
+    }
+
+    /// The tightest curvature the robot can carry the box round, 1/m: on
+    /// an arc of radius R, with the box's heading along it, the robot sits
+    /// the lever L behind the box and meets the face at the contact angle
+    /// atan(L / R), which `mpc.phi_max_deg` bounds; so R ≥ L / tan φ_max.
+    /// A path that bends tighter over a lever's length is refused.
+    pub fn tightest_pushable_curvature(&self) -> f64 {
+        self.phi_max().tan() / self.push_lever()
+    }
+
     /// Bound on |φ|, rad.
     pub fn phi_max(&self) -> f64 {
         self.mpc.phi_max()

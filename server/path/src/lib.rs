@@ -56,6 +56,15 @@ pub struct Projection {
     pub distance: f64,
 }
 
+/// The tightest bend of a path ([`BoxPath::tightest_bend`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Bend {
+    /// Arc length along the path, m.
+    pub at: f64,
+    /// |curvature| there, 1/m.
+    pub curvature: f64,
+}
+
 impl BoxPath {
     /// Checks and builds a path. Field names are relative to the `Path`
     /// message (`points[3]`, `speed`).
@@ -163,6 +172,55 @@ impl BoxPath {
         let (i, _) = self.segment_at(s);
         let (a, b) = (self.points[i], self.points[i + 1]);
         (b[1] - a[1]).atan2(b[0] - a[0])
+    }
+
+    /// The path's curvature at arc length `s`, judged over `window` m,
+    /// 1/m, left positive: the turn from the segment at `s − window/2` to
+    /// the one at `s + window/2`, over the arc length between their
+    /// middles (so a sampled arc gives its own curvature, and a corner
+    /// between straight segments that of the arc through their middles).
+    pub fn curvature_at(&self, s: f64, window: f64) -> f64 {
+        let (i, _) = self.segment_at(s - window / 2.0);
+        let (j, _) = self.segment_at(s + window / 2.0);
+        if i == j {
+            return 0.0;
+        }
+        let middle = |k: usize| 0.5 * (self.cum[k] + self.cum[k + 1]);
+        let heading = |k: usize| {
+            let (a, b) = (self.points[k], self.points[k + 1]);
+            (b[1] - a[1]).atan2(b[0] - a[0])
+        };
+        freepush_model::contact::wrap_angle(heading(j) - heading(i)) / (middle(j) - middle(i))
+    }
+
+    /// Where the path bends tightest, its curvature judged over `window`
+    /// m ([`BoxPath::curvature_at`]), looked for every [`SHAPE_SPACING`] / 2.
+    pub fn tightest_bend(&self, window: f64) -> Bend {
+        let step = SHAPE_SPACING / 2.0;
+        let n = (self.length() / step).ceil() as usize;
+        (0..=n)
+            .map(|i| {
+                let at = (i as f64 * step).min(self.length());
+                Bend {
+                    at,
+                    curvature: self.curvature_at(at, window).abs(),
+                }
+            })
+            .fold(
+                Bend {
+                    at: 0.0,
+                    curvature: 0.0,
+                },
+                |a, b| if b.curvature > a.curvature { b } else { a },
+            )
+    }
+
+    /// The signed distance of `p` from the path's point at arc length
+    /// `s`, across the path's direction there, m, left positive.
+    pub fn offset_at(&self, p: [f64; 2], s: f64) -> f64 {
+        let q = self.point_at(s);
+        let (sin, cos) = self.heading_at(s).sin_cos();
+        cos * (p[1] - q[1]) - sin * (p[0] - q[0])
     }
 
     /// The nearest point of the whole path to `p`.
@@ -428,5 +486,39 @@ mod tests {
         let c = t.observe(&path, [0.2, 0.0]);
         assert_eq!(c.progress, b.progress);
         assert!(!c.at_end(0.05));
+    }
+
+    #[test]
+    fn a_path_bends_as_tight_as_its_arcs_and_a_corner_as_the_arc_that_cuts_it() {
+        let start = [0.0, 0.0, 0.0];
+        let arcs = BoxPath::along_arcs(start, &[(0.0, 0.5), (2.0, 0.75), (-2.0, 0.75)]);
+        let path = BoxPath::new(arcs, None, 0.15, PathFinish::Stop).unwrap();
+        let bend = path.tightest_bend(0.4);
+        assert!((bend.curvature - 2.0).abs() < 0.05, "{bend:?}");
+        assert!(bend.at > 0.6 && bend.at < 2.0, "{bend:?}");
+        assert!(
+            (path.offset_at([0.2, 0.1], 0.2) - 0.1).abs() < 1e-12,
+            "left"
+        );
+        assert!(
+            (path.offset_at([0.2, -0.1], 0.2) + 0.1).abs() < 1e-12,
+            "right"
+        );
+        // Left, then right: the sign changes.
+        assert!(path.curvature_at(0.9, 0.4) > 1.9);
+        assert!(path.curvature_at(1.7, 0.4) < -1.9);
+        assert!(path.curvature_at(0.1, 0.4).abs() < 1e-12, "straight");
+        // A right-angle corner between 0.2 m segments: π/2 over 0.2 m.
+        let corner = BoxPath::new(
+            vec![[0.0, 0.0], [0.2, 0.0], [0.2, 0.2]],
+            None,
+            0.15,
+            PathFinish::Stop,
+        )
+        .unwrap();
+        let bend = corner.tightest_bend(0.5);
+        let quarter = std::f64::consts::FRAC_PI_2;
+        assert!((bend.curvature - quarter / 0.2).abs() < 1e-9, "{bend:?}");
+        assert!((corner.tightest_bend(0.01).curvature - quarter / 0.2).abs() < 1e-9);
     }
 }

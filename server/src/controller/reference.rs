@@ -51,10 +51,15 @@ pub(super) fn references(
     let contact_weight = config.mpc.contact_angle_weight;
     // The reference at arc length s, `straight` there: on the path, or
     // past its end.
+    // Moved across the path by the offset's integral (paths only).
+    let across = |point: [f64; 2], heading: f64| {
+        let (sin, cos) = heading.sin_cos();
+        [point[0] - t.offset * sin, point[1] + t.offset * cos]
+    };
     let reference = |s: f64, straight: bool| -> Reference {
         if s <= length {
             Reference {
-                point: path.point_at(s),
+                point: across(path.point_at(s), path.heading_at(s)),
                 heading: path.heading_at(s),
                 lateral_weight: weight,
                 lag_weight,
@@ -63,7 +68,10 @@ pub(super) fn references(
         } else if run_through {
             let (sin, cos) = end[2].sin_cos();
             Reference {
-                point: [end[0] + (s - length) * cos, end[1] + (s - length) * sin],
+                point: across(
+                    [end[0] + (s - length) * cos, end[1] + (s - length) * sin],
+                    end[2],
+                ),
                 heading: end[2],
                 lateral_weight: weight,
                 lag_weight,
@@ -104,8 +112,19 @@ pub(super) fn references(
     let straight_at = |s: f64| straight_at(path, s, &tuning.straight);
     let mut s = t.status.progress;
     let mut straight = straight_at(s);
+    // A path's reference slows where it bends more than the robot turns
+    // at its speed ([`super::tuning::PathTuning::bend_turn_rate_fraction`]).
+    let fraction = tuning.path.bend_turn_rate_fraction;
+    let turnable = fraction * config.robot.omega_max;
+    let lever = config.push_lever();
+    let bend_limit = |s: f64| -> f64 {
+        if t.route.is_some() || fraction == 0.0 {
+            return f64::INFINITY;
+        }
+        turnable / path.curvature_at(s, lever).abs()
+    };
     let mut advance = || {
-        s += profile.speed_at(s, straight) * dt;
+        s += profile.speed_at(s, straight).min(bend_limit(s)) * dt;
         straight = straight_at(s);
         (s, straight)
     };
@@ -228,6 +247,7 @@ mod tests {
                 approach: config.mpc.route_approach_length,
                 slow: false,
             }),
+            offset: 0.0,
             rerouted: false,
         }
     }
@@ -296,5 +316,45 @@ mod tests {
         let last = r.stages.last().unwrap();
         assert!(last.point[0] > end[0] + 0.5, "{last:?}");
         assert_eq!(last.lateral_weight, config.mpc.route_weight);
+    }
+
+    #[test]
+    fn a_path_reference_slows_in_a_bend_and_moves_across_by_its_offset() {
+        let config = Config::default();
+        let mut tuning = ControllerTuning::default();
+        // A 0.5 m radius arc at 0.15 m/s: the box turns at 0.3 rad/s.
+        let points = BoxPath::along_arcs([0.0; 3], &[(2.0, 3.0)]);
+        let path = Arc::new(BoxPath::new(points, None, 0.15, PathFinish::Stop).unwrap());
+        let step = Tracking {
+            path: path.clone(),
+            status: PathStatus {
+                progress: 0.5,
+                remaining: path.length() - 0.5,
+                lateral_error: 0.0,
+                end_distance: 1.0,
+            },
+            weight: config.mpc.path_weight,
+            route: None,
+            offset: 0.0,
+            rerouted: false,
+        };
+        let free = references(&step, &config, &tuning, 0);
+        assert!(spacing(&free).iter().all(|&d| (d - 0.015).abs() < 1e-4));
+        // At most 0.4 of omega_max (0.2 rad/s) round 0.5 m: 0.1 m/s.
+        tuning.path.bend_turn_rate_fraction = 0.4;
+        let slowed = references(&step, &config, &tuning, 0);
+        assert!(spacing(&slowed).iter().all(|&d| (d - 0.01).abs() < 1e-4));
+        // An offset of 2 cm to the left moves every reference 2 cm towards
+        // the centre of the arc, which turns left.
+        let moved = Tracking {
+            offset: 0.02,
+            ..step.clone()
+        };
+        let m = references(&moved, &config, &ControllerTuning::default(), 0);
+        let centre = [0.0, 0.5];
+        let radius = |p: [f64; 2]| (p[0] - centre[0]).hypot(p[1] - centre[1]);
+        for (a, b) in m.stages.iter().zip(&free.stages) {
+            assert!((radius(b.point) - radius(a.point) - 0.02).abs() < 1e-3);
+        }
     }
 }

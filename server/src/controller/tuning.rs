@@ -27,6 +27,7 @@ pub struct ControllerTuning {
     pub straight: StraightTuning,
     pub calm: CalmTuning,
     pub slow_finish: SlowFinishTuning,
+    pub path: PathTuning,
     /// The online delay estimator's (`mpc.estimate_delay`).
     pub delay: crate::delay::DelayTuning,
     /// The cold-start templates' ([`crate::template`]).
@@ -44,6 +45,7 @@ impl ControllerTuning {
         self.straight.validate()?;
         self.calm.validate()?;
         self.slow_finish.validate()?;
+        self.path.validate()?;
         self.delay.validate()?;
         self.templates.validate()
     }
@@ -492,6 +494,59 @@ impl SlowFinishTuning {
             10.0,
         )?;
         check_range("tuning.slow_finish.speed", self.speed, 0.001, 10.0)
+    }
+}
+
+/// How a path goal's references follow its bends
+/// (docs/decisions/paths.md).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct PathTuning {
+    /// The reference slows where the path bends, so that the box's turn
+    /// rate there (speed × curvature, the curvature judged over the push's
+    /// lever) is at most this fraction of `robot.omega_max`; 0 never slows
+    /// it. Default 0.
+    pub bend_turn_rate_fraction: f64,
+    /// Gain of the integral of the box's signed offset across the path,
+    /// 1/s: the references are moved across the path against it, so a
+    /// box that keeps to one side (the model leaves out the floor's and
+    /// the bumper's real friction) is brought onto the path. 0 is off.
+    /// Default 0.
+    pub lateral_integral_gain: f64,
+    /// The most the references are moved across the path, m. Default 0.05.
+    pub lateral_integral_max: f64,
+}
+
+impl Default for PathTuning {
+    fn default() -> Self {
+        Self {
+            bend_turn_rate_fraction: 0.0,
+            lateral_integral_gain: 0.0,
+            lateral_integral_max: 0.05,
+        }
+    }
+}
+
+impl PathTuning {
+    fn validate(&self) -> Result<(), ParamError> {
+        check_range(
+            "tuning.path.bend_turn_rate_fraction",
+            self.bend_turn_rate_fraction,
+            0.0,
+            1.0,
+        )?;
+        check_range(
+            "tuning.path.lateral_integral_gain",
+            self.lateral_integral_gain,
+            0.0,
+            100.0,
+        )?;
+        check_range(
+            "tuning.path.lateral_integral_max",
+            self.lateral_integral_max,
+            0.0,
+            1.0,
+        )
     }
 }
 
