@@ -151,12 +151,18 @@ async fn invalid_paths_are_refused_naming_the_field() {
         None,
     );
     let one = config::path(&[[0.5, 0.0]], None);
+    // A 0.2 m radius: tighter than the 0.267 m the robot can push round.
+    let tight = config::path(
+        &freepush_config::path::BoxPath::along_arcs([0.5, 0.0, 0.0], &[(5.0, 0.6)]),
+        None,
+    );
     let cases = [
         (nan, "path.points[1].x"),
         (repeated, "path.points[2]"),
         (too_fast, "path.speed"),
         (too_many, "path.points"),
         (one, "path.points"),
+        (tight, "path.points"),
     ];
     for (path, field) in &cases {
         // In the session config …

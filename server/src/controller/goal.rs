@@ -153,6 +153,12 @@ impl Goals {
         }
     }
 
+    /// The pose goal of the last route step, if any.
+    #[cfg(test)]
+    pub(super) fn route_goal(&self) -> Option<[f64; 3]> {
+        self.route_goal
+    }
+
     /// New routes the routed pose goal has been given after misses, and
     /// their length in all, m.
     pub(super) fn reroutes(&self) -> (u32, f64) {

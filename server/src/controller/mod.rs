@@ -131,6 +131,12 @@ impl Controller {
     /// `[x, y, θ]` and return the command to send now.
     pub fn step(&mut self, state: &State, goal: [f64; 3]) -> Result<StepOutput, ControllerError> {
         self.observer.observe_delay(state);
+        self.pose_step(state, goal)
+    }
+
+    /// The goal, reference and solve stages of a pose-goal step (the delay
+    /// observed).
+    fn pose_step(&mut self, state: &State, goal: [f64; 3]) -> Result<StepOutput, ControllerError> {
         let mut out = match self.pose_target(state, goal) {
             PoseStep::GivenUp(miss) => {
                 // Given up: a stop, without a solve (its status is not read).
@@ -156,6 +162,19 @@ impl Controller {
         };
         self.observer.observe_delay(state);
         let status = tracking.status;
+        // The last metres of a path that stops are finished as a pose goal
+        // on its end: a route there and the route's finish
+        // ([`tuning::PathTuning::finish_length`]).
+        let finish = self.tuning.path.finish_length;
+        if tracking.path.finish() == freepush_config::PathFinish::Stop
+            && finish > 0.0
+            && status.remaining <= finish
+        {
+            let end = tracking.path.end_goal();
+            let mut out = self.pose_step(state, end)?;
+            out.path = Some(status);
+            return Ok(out);
+        }
         let mut out = self.plan(state, Target::Track(tracking))?;
         out.path = Some(status);
         Ok(self.sent(out))

@@ -229,3 +229,29 @@ fn a_box_off_its_line_at_the_end_of_its_route_is_brought_in_slowly() {
     let mut c = Controller::new(Config::default()).unwrap();
     assert!(c.set_goal_tolerance(0.0).is_err());
 }
+
+#[test]
+fn a_path_is_finished_as_a_pose_goal_on_its_end_over_its_last_metres_only_when_asked() {
+    let config = Config::default();
+    let start: State = [0.0; NX];
+    let object = config.model().object_pose(&start);
+    let end = [object[0] + 0.4, object[1]];
+    let path = Arc::new(
+        BoxPath::new(
+            vec![[object[0], object[1]], end],
+            None,
+            0.15,
+            PathFinish::Stop,
+        )
+        .unwrap(),
+    );
+    for (finish_length, routed) in [(0.0, None), (0.5, Some([end[0], end[1], 0.0]))] {
+        let mut tuning = ControllerTuning::default();
+        tuning.path.finish_length = finish_length;
+        let mut c = Controller::with_tuning(config.clone(), tuning).unwrap();
+        c.set_path(Some(path.clone()));
+        let out = c.step_path(&start).unwrap();
+        assert_eq!(c.goals.route_goal(), routed, "{finish_length}");
+        assert!(out.path.is_some_and(|s| (s.remaining - 0.4).abs() < 1e-9));
+    }
+}

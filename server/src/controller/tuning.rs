@@ -515,6 +515,11 @@ pub struct PathTuning {
     pub lateral_integral_gain: f64,
     /// The most the references are moved across the path, m. Default 0.05.
     pub lateral_integral_max: f64,
+    /// Over a path's last this many m (a path that stops at its end), the
+    /// box is brought in as to a pose goal on the end: a route from where
+    /// it is, the route's finish, and a miss's rule. 0 tracks the path to
+    /// its end. Default 0.
+    pub finish_length: f64,
 }
 
 impl Default for PathTuning {
@@ -523,6 +528,7 @@ impl Default for PathTuning {
             bend_turn_rate_fraction: 0.0,
             lateral_integral_gain: 0.0,
             lateral_integral_max: 0.05,
+            finish_length: 0.0,
         }
     }
 }
@@ -546,7 +552,8 @@ impl PathTuning {
             self.lateral_integral_max,
             0.0,
             1.0,
-        )
+        )?;
+        check_range("tuning.path.finish_length", self.finish_length, 0.0, 100.0)
     }
 }
 
