@@ -215,14 +215,6 @@ impl BoxPath {
             )
     }
 
-    /// The signed distance of `p` from the path's point at arc length
-    /// `s`, across the path's direction there, m, left positive.
-    pub fn offset_at(&self, p: [f64; 2], s: f64) -> f64 {
-        let q = self.point_at(s);
-        let (sin, cos) = self.heading_at(s).sin_cos();
-        cos * (p[1] - q[1]) - sin * (p[0] - q[0])
-    }
-
     /// The nearest point of the whole path to `p`.
     pub fn nearest(&self, p: [f64; 2]) -> Projection {
         self.nearest_in(p, 0.0, self.length())
@@ -496,14 +488,6 @@ mod tests {
         let bend = path.tightest_bend(0.4);
         assert!((bend.curvature - 2.0).abs() < 0.05, "{bend:?}");
         assert!(bend.at > 0.6 && bend.at < 2.0, "{bend:?}");
-        assert!(
-            (path.offset_at([0.2, 0.1], 0.2) - 0.1).abs() < 1e-12,
-            "left"
-        );
-        assert!(
-            (path.offset_at([0.2, -0.1], 0.2) + 0.1).abs() < 1e-12,
-            "right"
-        );
         // Left, then right: the sign changes.
         assert!(path.curvature_at(0.9, 0.4) > 1.9);
         assert!(path.curvature_at(1.7, 0.4) < -1.9);

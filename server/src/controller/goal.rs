@@ -73,9 +73,6 @@ pub(super) struct Tracking {
     pub weight: f64,
     /// A route's pose goal and how it finishes this step; `None` for a path.
     pub route: Option<RouteGoal>,
-    /// How far the references are moved across the path, m, left positive
-    /// ([`super::tuning::PathTuning::lateral_integral_gain`]; 0 for routes).
-    pub offset: f64,
     /// Whether this step gave the goal a new route after a stall.
     pub rerouted: bool,
 }
@@ -129,9 +126,6 @@ enum Route {
 pub(super) struct Goals {
     /// The path of path steps and the box's progress on it.
     path: Option<(Arc<BoxPath>, PathTracker)>,
-    /// The integral of the box's signed offset across the path, m
-    /// ([`super::tuning::PathTuning`]).
-    path_bias: f64,
     /// The pose goal of the last route step.
     route_goal: Option<[f64; 3]>,
     route: Route,
@@ -145,7 +139,6 @@ impl Goals {
     pub(super) fn new() -> Self {
         Self {
             path: None,
-            path_bias: 0.0,
             route_goal: None,
             route: Route::Unplanned,
             reroutes: 0,
@@ -167,7 +160,6 @@ impl Goals {
 
     pub(super) fn set_path(&mut self, path: Option<Arc<BoxPath>>) {
         self.path = path.map(|p| (p, PathTracker::new()));
-        self.path_bias = 0.0;
     }
 
     pub(super) fn path(&self) -> Option<&Arc<BoxPath>> {
@@ -179,7 +171,6 @@ impl Goals {
         if let Some((_, tracker)) = &mut self.path {
             *tracker = PathTracker::new();
         }
-        self.path_bias = 0.0;
     }
 
     /// Forgets the route of the pose goal.
@@ -191,26 +182,15 @@ impl Goals {
     }
 
     /// A path step's target: the box at `object` on the path; `None`
-    /// without a path. Its offset across the path goes into the integral
-    /// that moves the references ([`super::tuning::PathTuning`]).
-    pub(super) fn path_target(
-        &mut self,
-        config: &Config,
-        tuning: &ControllerTuning,
-        object: [f64; 3],
-    ) -> Option<Tracking> {
+    /// without a path.
+    pub(super) fn path_target(&mut self, config: &Config, object: [f64; 3]) -> Option<Tracking> {
         let (path, tracker) = self.path.as_mut()?;
         let status = tracker.observe(path, [object[0], object[1]]);
-        let t = &tuning.path;
-        let e = path.offset_at([object[0], object[1]], status.progress);
-        self.path_bias = (self.path_bias + t.lateral_integral_gain * e * config.mpc.dt)
-            .clamp(-t.lateral_integral_max, t.lateral_integral_max);
         Some(Tracking {
             path: path.clone(),
             status,
             weight: config.mpc.path_weight,
             route: None,
-            offset: -self.path_bias,
             rerouted: false,
         })
     }
@@ -317,7 +297,6 @@ impl Goals {
             path: path.clone(),
             status,
             weight: config.mpc.route_weight,
-            offset: 0.0,
             route: Some(RouteGoal {
                 goal,
                 approach,
@@ -565,38 +544,5 @@ mod tests {
             );
             assert_eq!(g.reroutes(), (0, 0.0), "no route was given");
         }
-    }
-
-    #[test]
-    fn a_box_that_keeps_to_one_side_of_its_path_moves_the_references_to_the_other() {
-        let config = Config::default();
-        let mut tuning = ControllerTuning::default();
-        let path =
-            BoxPath::new(vec![[0.0, 0.0], [3.0, 0.0]], None, 0.15, PathFinish::Stop).unwrap();
-        let mut g = Goals::new();
-        g.set_path(Some(Arc::new(path)));
-        // Off by default: no offset.
-        let t = g.path_target(&config, &tuning, [1.0, 0.02, 0.0]).unwrap();
-        assert_eq!(t.offset, 0.0);
-        // 2 cm to the left at a gain of 1/s: 2 mm a second, to the right,
-        // up to the bound.
-        tuning.path.lateral_integral_gain = 1.0;
-        let offsets: Vec<f64> = (0..400)
-            .map(|k| {
-                let x = 1.0 + 0.001 * k as f64;
-                g.path_target(&config, &tuning, [x, 0.02, 0.0])
-                    .unwrap()
-                    .offset
-            })
-            .collect();
-        assert!(
-            (offsets[9] + 0.02 * 10.0 * config.mpc.dt).abs() < 1e-12,
-            "{offsets:?}"
-        );
-        assert_eq!(offsets[399], -tuning.path.lateral_integral_max);
-        // A new path starts again.
-        g.restart_path();
-        let t = g.path_target(&config, &tuning, [1.0, 0.0, 0.0]).unwrap();
-        assert_eq!(t.offset, 0.0);
     }
 }

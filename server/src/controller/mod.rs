@@ -154,7 +154,7 @@ impl Controller {
     /// error without one).
     pub fn step_path(&mut self, state: &State) -> Result<StepOutput, ControllerError> {
         let object = self.solve.problem().model().object_pose(state);
-        let Some(tracking) = self.goals.path_target(&self.config, &self.tuning, object) else {
+        let Some(tracking) = self.goals.path_target(&self.config, object) else {
             return Err(ControllerError::Config(freepush_model::ParamError::new(
                 "path",
                 "a path step needs a path",

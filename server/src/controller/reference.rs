@@ -51,15 +51,10 @@ pub(super) fn references(
     let contact_weight = config.mpc.contact_angle_weight;
     // The reference at arc length s, `straight` there: on the path, or
     // past its end.
-    // Moved across the path by the offset's integral (paths only).
-    let across = |point: [f64; 2], heading: f64| {
-        let (sin, cos) = heading.sin_cos();
-        [point[0] - t.offset * sin, point[1] + t.offset * cos]
-    };
     let reference = |s: f64, straight: bool| -> Reference {
         if s <= length {
             Reference {
-                point: across(path.point_at(s), path.heading_at(s)),
+                point: path.point_at(s),
                 heading: path.heading_at(s),
                 lateral_weight: weight,
                 lag_weight,
@@ -68,10 +63,7 @@ pub(super) fn references(
         } else if run_through {
             let (sin, cos) = end[2].sin_cos();
             Reference {
-                point: across(
-                    [end[0] + (s - length) * cos, end[1] + (s - length) * sin],
-                    end[2],
-                ),
+                point: [end[0] + (s - length) * cos, end[1] + (s - length) * sin],
                 heading: end[2],
                 lateral_weight: weight,
                 lag_weight,
@@ -247,7 +239,6 @@ mod tests {
                 approach: config.mpc.route_approach_length,
                 slow: false,
             }),
-            offset: 0.0,
             rerouted: false,
         }
     }
@@ -319,7 +310,7 @@ mod tests {
     }
 
     #[test]
-    fn a_path_reference_slows_in_a_bend_and_moves_across_by_its_offset() {
+    fn a_path_reference_slows_where_the_path_bends_when_asked() {
         let config = Config::default();
         let mut tuning = ControllerTuning::default();
         // A 0.5 m radius arc at 0.15 m/s: the box turns at 0.3 rad/s.
@@ -335,7 +326,6 @@ mod tests {
             },
             weight: config.mpc.path_weight,
             route: None,
-            offset: 0.0,
             rerouted: false,
         };
         let free = references(&step, &config, &tuning, 0);
@@ -344,17 +334,5 @@ mod tests {
         tuning.path.bend_turn_rate_fraction = 0.4;
         let slowed = references(&step, &config, &tuning, 0);
         assert!(spacing(&slowed).iter().all(|&d| (d - 0.01).abs() < 1e-4));
-        // An offset of 2 cm to the left moves every reference 2 cm towards
-        // the centre of the arc, which turns left.
-        let moved = Tracking {
-            offset: 0.02,
-            ..step.clone()
-        };
-        let m = references(&moved, &config, &ControllerTuning::default(), 0);
-        let centre = [0.0, 0.5];
-        let radius = |p: [f64; 2]| (p[0] - centre[0]).hypot(p[1] - centre[1]);
-        for (a, b) in m.stages.iter().zip(&free.stages) {
-            assert!((radius(b.point) - radius(a.point) - 0.02).abs() < 1e-3);
-        }
     }
 }

@@ -507,14 +507,6 @@ pub struct PathTuning {
     /// lever) is at most this fraction of `robot.omega_max`; 0 never slows
     /// it. Default 0.
     pub bend_turn_rate_fraction: f64,
-    /// Gain of the integral of the box's signed offset across the path,
-    /// 1/s: the references are moved across the path against it, so a
-    /// box that keeps to one side (the model leaves out the floor's and
-    /// the bumper's real friction) is brought onto the path. 0 is off.
-    /// Default 0.
-    pub lateral_integral_gain: f64,
-    /// The most the references are moved across the path, m. Default 0.05.
-    pub lateral_integral_max: f64,
     /// Over a path's last this many m (a path that stops at its end), the
     /// box is brought in as to a pose goal on the end: a route from where
     /// it is, the route's finish, and a miss's rule. 0 tracks the path to
@@ -526,8 +518,6 @@ impl Default for PathTuning {
     fn default() -> Self {
         Self {
             bend_turn_rate_fraction: 0.0,
-            lateral_integral_gain: 0.0,
-            lateral_integral_max: 0.05,
             finish_length: 0.0,
         }
     }
@@ -538,18 +528,6 @@ impl PathTuning {
         check_range(
             "tuning.path.bend_turn_rate_fraction",
             self.bend_turn_rate_fraction,
-            0.0,
-            1.0,
-        )?;
-        check_range(
-            "tuning.path.lateral_integral_gain",
-            self.lateral_integral_gain,
-            0.0,
-            100.0,
-        )?;
-        check_range(
-            "tuning.path.lateral_integral_max",
-            self.lateral_integral_max,
             0.0,
             1.0,
         )?;
