@@ -328,6 +328,7 @@ mod tests {
             route: None,
             rerouted: false,
         };
+        tuning.path.bend_turn_rate_fraction = 0.0;
         let free = references(&step, &config, &tuning, 0);
         assert!(spacing(&free).iter().all(|&d| (d - 0.015).abs() < 1e-4));
         // At most 0.4 of omega_max (0.2 rad/s) round 0.5 m: 0.1 m/s.

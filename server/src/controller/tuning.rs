@@ -505,7 +505,11 @@ pub struct PathTuning {
     /// The reference slows where the path bends, so that the box's turn
     /// rate there (speed × curvature, the curvature judged over the push's
     /// lever) is at most this fraction of `robot.omega_max`; 0 never slows
-    /// it. Default 0.
+    /// it. Default 0.3: round 0.5 m at 0.075 m/s instead of 0.15, which
+    /// brought `tight_turn` on the physics plant from 0 of 7 draws at its
+    /// end within 0.03 m to 6, and its lateral RMSE from 0.10 m to 0.028 m;
+    /// bends of 1 m radius and wider are not slowed at 0.15 m/s
+    /// (docs/decisions/paths.md).
     pub bend_turn_rate_fraction: f64,
     /// Over a path's last this many m (a path that stops at its end), the
     /// box is brought in as to a pose goal on the end: a route from where
@@ -517,7 +521,7 @@ pub struct PathTuning {
 impl Default for PathTuning {
     fn default() -> Self {
         Self {
-            bend_turn_rate_fraction: 0.0,
+            bend_turn_rate_fraction: 0.3,
             finish_length: 0.0,
         }
     }
