@@ -18,7 +18,7 @@ use freepush_config::PathTracker;
 use freepush_model::{ContactEstimate, Model, Observation, State};
 use freepush_plant::Plant;
 
-use crate::controller::{Controller, ControllerError, StepOutput};
+use crate::controller::{Controller, ControllerError, Miss, MissRule, StepOutput};
 
 /// A closed-loop task: start state and object goal position, or a path
 /// for the object (whose last waypoint is then the goal).
@@ -32,6 +32,13 @@ pub struct Scenario {
 
 /// Desired box speed of the path scenarios, m/s.
 pub const PATH_SPEED: f64 = freepush_config::path::DEFAULT_PATH_SPEED;
+
+/// Radius of the tight paths' arcs, m ([`Scenario::tight_paths`]): the
+/// tightest issue 30 asks paths to be followed round.
+pub const TIGHT_RADIUS: f64 = 0.5;
+
+/// Length of the straights before and after the tight paths' arcs, m.
+pub const TIGHT_STRAIGHT: f64 = 0.3;
 
 impl Scenario {
     /// A goal `distance` away from the object's start pose at `bearing_deg`
@@ -101,6 +108,28 @@ impl Scenario {
         ]
     }
 
+    /// Tight paths, run only when named (`bench --scenario tight_s`):
+    /// `tight_s`, a slalom of three arcs of radius 0.5 m, left, right,
+    /// left, 0.75 m each (the curvature changes sign every 0.75 m), and
+    /// `tight_turn`, a quarter circle of radius 0.5 m, each between
+    /// straights of 0.3 m, at [`PATH_SPEED`].
+    pub fn tight_paths(model: &Model) -> Vec<Scenario> {
+        let (k, arc) = (1.0 / TIGHT_RADIUS, 0.75);
+        let quarter = TIGHT_RADIUS * std::f64::consts::FRAC_PI_2;
+        let slalom = [
+            (0.0, TIGHT_STRAIGHT),
+            (k, arc),
+            (-k, arc),
+            (k, arc),
+            (0.0, TIGHT_STRAIGHT),
+        ];
+        let turn = [(0.0, TIGHT_STRAIGHT), (k, quarter), (0.0, TIGHT_STRAIGHT)];
+        vec![
+            Self::along("tight_s", model, move |p| BoxPath::along_arcs(p, &slalom)),
+            Self::along("tight_turn", model, move |p| BoxPath::along_arcs(p, &turn)),
+        ]
+    }
+
     /// The sideways goals of the paper's Fig. 6c (free against stable
     /// pushing): 0.6 m beside the box, to its left and to its right, from
     /// d = 0, φ = 0. With `straight_1.5m` (Fig. 6 straight ahead) and
@@ -167,6 +196,9 @@ pub struct RunLimits {
     pub tolerance: f64,
     /// Simulated time limit, s. Default 40.
     pub time_limit: f64,
+    /// What a pose goal's miss does (a session's `on_miss` and
+    /// `max_reroute_travel`); a goal given up ends the run. Default theirs.
+    pub miss: MissRule,
 }
 
 impl Default for RunLimits {
@@ -174,6 +206,7 @@ impl Default for RunLimits {
         Self {
             tolerance: freepush_config::SessionSettings::default().goal_tolerance,
             time_limit: 40.0,
+            miss: MissRule::default(),
         }
     }
 }
@@ -215,6 +248,9 @@ pub struct RunOutcome {
     pub sim_time: f64,
     pub final_object: [f64; 3],
     pub steps: Vec<StepRecord>,
+    /// The controller gave the goal up after a miss: why (the run ended
+    /// there, the robot stopped).
+    pub miss: Option<Miss>,
 }
 
 impl RunOutcome {
@@ -258,6 +294,7 @@ pub fn run(
 ) -> Result<RunOutcome, ControllerError> {
     let model = controller.config().model();
     controller.set_goal_tolerance(limits.tolerance)?;
+    controller.set_miss_rule(limits.miss)?;
     controller.reset();
     if scenario.path.is_some() || controller.path().is_some() {
         controller.set_path(scenario.path.clone());
@@ -273,7 +310,8 @@ pub fn run(
     let mut previous: Option<(Observation, ContactEstimate)> = None;
     let mut reached = done(plant.object_pose());
     let mut error = error_of(plant.object_pose());
-    while !reached && plant.time() < limits.time_limit - 1e-9 {
+    let mut miss = None;
+    while !reached && miss.is_none() && plant.time() < limits.time_limit - 1e-9 {
         let obs = plant.observe();
         let started = Instant::now();
         let estimate = model.estimate(&obs, previous.as_ref().map(|(o, e)| (o, e)));
@@ -295,6 +333,7 @@ pub fn run(
                 .map(|p| p.nearest([object[0], object[1]]).distance),
         };
         plant.step(record.output.command.v, record.output.command.omega);
+        miss = record.output.miss;
         previous = Some((obs, estimate));
         error = error_of(plant.object_pose());
         reached = done(plant.object_pose());
@@ -308,5 +347,6 @@ pub fn run(
         sim_time: plant.time(),
         final_object: plant.object_pose(),
         steps,
+        miss,
     })
 }

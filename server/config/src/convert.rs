@@ -9,7 +9,7 @@ use freepush_proto::v1 as pb;
 
 use crate::path::{BoxPath, PathFinish, DEFAULT_PATH_SPEED};
 use crate::{
-    AdaptationSettings, Config, HessianStrategy, LinearSolver, MpcMode, MpcSettings,
+    AdaptationSettings, Config, HessianStrategy, LinearSolver, MpcMode, MpcSettings, OnMiss,
     SessionSettings,
 };
 
@@ -508,7 +508,27 @@ pub fn path_from_proto(p: &pb::Path, config: &Config) -> Result<BoxPath, ParamEr
         Err(_) => return Err(unknown_enum("finish", p.finish)),
     };
     let end_theta = p.points.last().and_then(|w| w.theta);
-    BoxPath::new(points, end_theta, speed, finish)
+    let path = BoxPath::new(points, end_theta, speed, finish)?;
+    // A bend the robot cannot carry the box round at all is refused; one
+    // it could only turn at less than this speed is slowed there by the
+    // controller (docs/decisions/paths.md).
+    let lever = config.push_lever();
+    let bend = path.tightest_bend(lever);
+    let limit = config.tightest_pushable_curvature();
+    if bend.curvature > limit {
+        return Err(ParamError::new(
+            "points",
+            format!(
+                "the path bends to a radius of {:.3} m at {:.2} m along it (judged over \
+                 {lever:.3} m, the push's lever): tighter than the {:.3} m the robot can push \
+                 the box round (lever / tan(mpc.phi_max_deg)); smooth the bend",
+                1.0 / bend.curvature,
+                bend.at,
+                1.0 / limit
+            ),
+        ));
+    }
+    Ok(path)
 }
 
 /// The canonical message of a checked path (how it reaches the workers).
@@ -537,6 +557,25 @@ pub fn path_to_proto(p: &BoxPath) -> pb::Path {
 /// `path.…`).
 pub fn path(p: &pb::Path, config: &Config) -> Result<BoxPath, ParamError> {
     path_from_proto(p, config).map_err(|e| e.under("path"))
+}
+
+/// A `SessionConfig.on_miss` value (a `pb::OnMiss`), checked; unspecified
+/// is the default.
+pub fn on_miss(value: i32) -> Result<OnMiss, ParamError> {
+    match pb::OnMiss::try_from(value) {
+        Ok(pb::OnMiss::Unspecified) => Ok(OnMiss::default()),
+        Ok(pb::OnMiss::Reroute) => Ok(OnMiss::Reroute),
+        Ok(pb::OnMiss::Stop) => Ok(OnMiss::Stop),
+        Err(_) => Err(unknown_enum("on_miss", value)),
+    }
+}
+
+/// The message value of `on_miss`.
+pub fn on_miss_to_proto(on_miss: OnMiss) -> pb::OnMiss {
+    match on_miss {
+        OnMiss::Reroute => pb::OnMiss::Reroute,
+        OnMiss::Stop => pb::OnMiss::Stop,
+    }
 }
 
 /// The opening message of a Control stream, checked.
@@ -585,6 +624,12 @@ impl SessionSetup {
             &mut settings.contact_tolerance,
             "contact_tolerance",
             s.contact_tolerance,
+        )?;
+        settings.on_miss = on_miss(s.on_miss)?;
+        set(
+            &mut settings.max_reroute_travel,
+            "max_reroute_travel",
+            s.max_reroute_travel,
         )?;
         settings.validate()?;
         Ok(Self {
@@ -832,6 +877,35 @@ mod tests {
         assert_eq!(s.settings, SessionSettings::default());
         let no_goal = pb::SessionConfig::default();
         assert_eq!(err_field(&no_goal), "goal");
+    }
+
+    #[test]
+    fn a_session_says_what_a_miss_does() {
+        let s = SessionSetup::from_proto(
+            &pb::SessionConfig {
+                on_miss: pb::OnMiss::Stop as i32,
+                max_reroute_travel: Some(0.0),
+                ..session(pb::Config::default())
+            },
+            &ProtoDefaults::default(),
+        )
+        .unwrap();
+        assert_eq!(s.settings.on_miss, OnMiss::Stop);
+        assert_eq!(s.settings.max_reroute_travel, 0.0);
+        let s = SessionSetup::from_proto(
+            &pb::SessionConfig {
+                on_miss: pb::OnMiss::Reroute as i32,
+                ..session(pb::Config::default())
+            },
+            &ProtoDefaults::default(),
+        )
+        .unwrap();
+        assert_eq!(s.settings.on_miss, OnMiss::Reroute);
+        assert_eq!(
+            s.settings.max_reroute_travel,
+            crate::MAX_REROUTE_TRAVEL,
+            "unset: the default"
+        );
     }
 
     #[test]
@@ -1478,6 +1552,20 @@ mod tests {
             ),
             (
                 pb::SessionConfig {
+                    on_miss: 9,
+                    ..session(pb::Config::default())
+                },
+                "on_miss",
+            ),
+            (
+                pb::SessionConfig {
+                    max_reroute_travel: Some(-1.0),
+                    ..session(pb::Config::default())
+                },
+                "max_reroute_travel",
+            ),
+            (
+                pb::SessionConfig {
                     goal: Some(pb::Goal {
                         x: nan,
                         y: 0.0,
@@ -1744,6 +1832,33 @@ mod tests {
             path: Some(p),
             ..Default::default()
         }
+    }
+
+    #[test]
+    fn a_path_bending_tighter_than_the_robot_can_push_round_is_refused() {
+        let config = Config::default();
+        // lever 0.463 m, φ_max 60°: 0.267 m.
+        let radius = 1.0 / config.tightest_pushable_curvature();
+        assert!((radius - 0.463 / 3f64.sqrt()).abs() < 1e-3, "{radius}");
+        let arc = |r: f64| pb::Path {
+            points: crate::path::BoxPath::along_arcs(
+                [0.0, 0.0, 0.0],
+                &[(0.0, 0.5), (1.0 / r, 1.0)],
+            )
+            .iter()
+            .map(|p| pb::Waypoint {
+                x: p[0],
+                y: p[1],
+                theta: None,
+            })
+            .collect(),
+            ..Default::default()
+        };
+        assert!(path(&arc(0.5), &config).is_ok());
+        assert!(path(&arc(1.1 * radius), &config).is_ok());
+        let e = path(&arc(0.9 * radius), &config).unwrap_err();
+        assert_eq!(e.field, "path.points");
+        assert!(e.reason.contains("bends to a radius of 0.24"), "{e}");
     }
 
     #[test]

@@ -24,6 +24,7 @@ pub(super) fn select_scenarios(
     }
     // Goals between the reference distances only when named.
     all.extend(Scenario::between(&model));
+    all.extend(Scenario::tight_paths(&model));
     names
         .iter()
         .map(|n| {

@@ -104,8 +104,19 @@ pub(super) fn references(
     let straight_at = |s: f64| straight_at(path, s, &tuning.straight);
     let mut s = t.status.progress;
     let mut straight = straight_at(s);
+    // A path's reference slows where it bends more than the robot turns
+    // at its speed ([`super::tuning::PathTuning::bend_turn_rate_fraction`]).
+    let fraction = tuning.path.bend_turn_rate_fraction;
+    let turnable = fraction * config.robot.omega_max;
+    let lever = config.push_lever();
+    let bend_limit = |s: f64| -> f64 {
+        if t.route.is_some() || fraction == 0.0 {
+            return f64::INFINITY;
+        }
+        turnable / path.curvature_at(s, lever).abs()
+    };
     let mut advance = || {
-        s += profile.speed_at(s, straight) * dt;
+        s += profile.speed_at(s, straight).min(bend_limit(s)) * dt;
         straight = straight_at(s);
         (s, straight)
     };
@@ -296,5 +307,33 @@ mod tests {
         let last = r.stages.last().unwrap();
         assert!(last.point[0] > end[0] + 0.5, "{last:?}");
         assert_eq!(last.lateral_weight, config.mpc.route_weight);
+    }
+
+    #[test]
+    fn a_path_reference_slows_where_the_path_bends_when_asked() {
+        let config = Config::default();
+        let mut tuning = ControllerTuning::default();
+        // A 0.5 m radius arc at 0.15 m/s: the box turns at 0.3 rad/s.
+        let points = BoxPath::along_arcs([0.0; 3], &[(2.0, 3.0)]);
+        let path = Arc::new(BoxPath::new(points, None, 0.15, PathFinish::Stop).unwrap());
+        let step = Tracking {
+            path: path.clone(),
+            status: PathStatus {
+                progress: 0.5,
+                remaining: path.length() - 0.5,
+                lateral_error: 0.0,
+                end_distance: 1.0,
+            },
+            weight: config.mpc.path_weight,
+            route: None,
+            rerouted: false,
+        };
+        tuning.path.bend_turn_rate_fraction = 0.0;
+        let free = references(&step, &config, &tuning, 0);
+        assert!(spacing(&free).iter().all(|&d| (d - 0.015).abs() < 1e-4));
+        // At most 0.4 of omega_max (0.2 rad/s) round 0.5 m: 0.1 m/s.
+        tuning.path.bend_turn_rate_fraction = 0.4;
+        let slowed = references(&step, &config, &tuning, 0);
+        assert!(spacing(&slowed).iter().all(|&d| (d - 0.01).abs() < 1e-4));
     }
 }

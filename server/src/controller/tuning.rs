@@ -27,6 +27,7 @@ pub struct ControllerTuning {
     pub straight: StraightTuning,
     pub calm: CalmTuning,
     pub slow_finish: SlowFinishTuning,
+    pub path: PathTuning,
     /// The online delay estimator's (`mpc.estimate_delay`).
     pub delay: crate::delay::DelayTuning,
     /// The cold-start templates' ([`crate::template`]).
@@ -46,6 +47,7 @@ impl ControllerTuning {
         self.straight.validate()?;
         self.calm.validate()?;
         self.slow_finish.validate()?;
+        self.path.validate()?;
         self.delay.validate()?;
         self.templates.validate()?;
         self.friction.validate()
@@ -495,6 +497,48 @@ impl SlowFinishTuning {
             10.0,
         )?;
         check_range("tuning.slow_finish.speed", self.speed, 0.001, 10.0)
+    }
+}
+
+/// How a path goal's references follow its bends
+/// (docs/decisions/paths.md).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct PathTuning {
+    /// The reference slows where the path bends, so that the box's turn
+    /// rate there (speed × curvature, the curvature judged over the push's
+    /// lever) is at most this fraction of `robot.omega_max`; 0 never slows
+    /// it. Default 0.3: round 0.5 m at 0.075 m/s instead of 0.15, which
+    /// brought `tight_turn` on the physics plant from 0 of 7 draws at its
+    /// end within 0.03 m to 6, and its lateral RMSE from 0.10 m to 0.028 m;
+    /// bends of 1 m radius and wider are not slowed at 0.15 m/s
+    /// (docs/decisions/paths.md).
+    pub bend_turn_rate_fraction: f64,
+    /// Over a path's last this many m (a path that stops at its end), the
+    /// box is brought in as to a pose goal on the end: a route from where
+    /// it is, the route's finish, and a miss's rule. 0 tracks the path to
+    /// its end. Default 0.
+    pub finish_length: f64,
+}
+
+impl Default for PathTuning {
+    fn default() -> Self {
+        Self {
+            bend_turn_rate_fraction: 0.3,
+            finish_length: 0.0,
+        }
+    }
+}
+
+impl PathTuning {
+    fn validate(&self) -> Result<(), ParamError> {
+        check_range(
+            "tuning.path.bend_turn_rate_fraction",
+            self.bend_turn_rate_fraction,
+            0.0,
+            1.0,
+        )?;
+        check_range("tuning.path.finish_length", self.finish_length, 0.0, 100.0)
     }
 }
 
