@@ -1,6 +1,6 @@
 //! Start-up calibration of admission control's prior: before the server
 //! takes requests, each worker runs a short closed loop of the default
-//! configuration on the model plant, one linear solver each, and the mean
+//! configuration on the model plant for each linear solver, and the mean
 //! of its warm steps' time per horizon interval becomes the server's
 //! measured step cost for that solver ([`Pool::interval_costs`]), which
 //! prices the sessions not yet measured
@@ -41,13 +41,15 @@ pub const STEPS: usize = 25;
 /// Session ids of the calibration, one per worker, far from the service's.
 const SESSION_BASE: u64 = u64::MAX - 1024;
 
-/// The linear solvers priced, in the order workers take them.
+/// The linear solvers priced, in the order each worker measures them.
 const SOLVERS: [LinearSolver; 2] = [LinearSolver::Mumps, LinearSolver::Structured];
 
 /// Runs the calibration on every worker at once and sets the pool's step
-/// cost of each linear solver from it: worker `i` measures solver `i mod 2`
-/// (a single worker both, one after the other), so with two workers or
-/// more the start-up takes no longer than for one solver. Returns the
+/// cost of each linear solver from it: every worker measures each solver in
+/// turn (about 0.1 s each). One solver per worker instead spread MUMPS's
+/// cost over six fresh starts by 1.21x (0.071 to 0.086 ms per interval,
+/// 28 to 36 of 40 robots admitted), where every worker's steps together
+/// had spread it by 1.03x (docs/decisions/admission.md). Returns the
 /// measured cost per interval, ms, of the default configuration's solver,
 /// or `None` when no worker answered for it (the server then starts on the
 /// fixed guess).
@@ -56,14 +58,9 @@ pub async fn calibrate(pool: &Arc<Pool>) -> Option<f64> {
     let tasks: Vec<_> = (0..pool.len())
         .map(|index| {
             let pool = pool.clone();
-            let solvers: Vec<LinearSolver> = if pool.len() == 1 {
-                SOLVERS.to_vec()
-            } else {
-                vec![SOLVERS[index % SOLVERS.len()]]
-            };
             tokio::spawn(async move {
                 let mut measured = Vec::new();
-                for solver in solvers {
+                for solver in SOLVERS {
                     measured.push((solver, run(&pool, index, solver).await));
                 }
                 measured
@@ -127,7 +124,8 @@ async fn run(pool: &Arc<Pool>, index: usize, solver: LinearSolver) -> Result<Vec
     let budget = Duration::from_secs_f64(config.mpc.deadline_ms / 1e3);
     let scenario = Scenario::relative("calibration", &model, 0.0, 1.5, 30.0);
     let mut plant = ModelPlant::new(model, scenario.start, config.mpc.dt);
-    let session = SESSION_BASE + index as u64;
+    let which = SOLVERS.iter().position(|&s| s == solver).unwrap_or(0);
+    let session = SESSION_BASE + (index * SOLVERS.len() + which) as u64;
     let pin = pool
         .open_on(index, session, config.to_proto())
         .await
