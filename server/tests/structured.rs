@@ -8,7 +8,16 @@ use freepush_server::config::{BoxPath, LinearSolver, MpcMode, PathFinish};
 use freepush_server::controller::{route::route, ControllerTuning};
 use freepush_server::{Config, Controller, HessianStrategy};
 use nalgebra::{DMatrix, DVector, SymmetricEigen};
-use std::sync::Arc;
+use std::sync::{Arc, Mutex, MutexGuard};
+
+/// The recorder of [`kkt::record`] is process-wide: while one test records,
+/// the solves of the others running beside it would be recorded too. Each
+/// test holds this for its whole run.
+static ONE_AT_A_TIME: Mutex<()> = Mutex::new(());
+
+fn one_at_a_time() -> MutexGuard<'static, ()> {
+    ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner())
+}
 
 const START: [f64; 9] = [0.0; 9];
 const GOAL: [f64; 3] = [1.2, 0.4, 0.0];
@@ -92,11 +101,13 @@ fn same_plans_within(name: &str, c: Config, route: Option<Arc<BoxPath>>, loose: 
 
 #[test]
 fn the_default_problem_gets_the_same_plans() {
+    let _one = one_at_a_time();
     same_plans("default", Config::default(), None);
 }
 
 #[test]
 fn short_horizons_substeps_and_push_force_rows_get_the_same_plans() {
+    let _one = one_at_a_time();
     let mut c = Config::default();
     c.mpc.horizon = 10;
     c.mpc.substeps = 3;
@@ -112,6 +123,7 @@ fn short_horizons_substeps_and_push_force_rows_get_the_same_plans() {
 
 #[test]
 fn stable_mode_paths_and_limited_memory_get_the_same_plans() {
+    let _one = one_at_a_time();
     let mut c = Config::default();
     c.mpc.mode = MpcMode::Stable;
     same_plans("stable", c, None);
@@ -173,6 +185,7 @@ fn check(what: &str, m: &SymmetricTriplets, d: &DMatrix<f64>, threshold: f64) ->
 /// is process-wide), so this is the only recording test in this binary.
 #[test]
 fn kkt_matrices_of_real_steps_have_the_reference_inertia() {
+    let _one = one_at_a_time();
     let mut c = converged(Config::default());
     c.mpc.horizon = 8;
     c.mpc.min_push_force = Some(0.1);
