@@ -60,7 +60,7 @@ pub struct StepOutput {
     /// Number of Ipopt solves this step made (more than one on a restart).
     pub solves: u32,
     /// Whether this step solved from rolled-out guesses instead of (only)
-    /// the warm start: the first step, a moved goal, or a parked plan.
+    /// the warm start: the first step, a moved goal, or no usable plan.
     pub restarted: bool,
     /// Whether the observed box came no closer to the goal over the last
     /// second although it is short of it.

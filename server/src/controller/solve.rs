@@ -3,10 +3,9 @@
 //! solution, shifted by the periods since, is the warm start; a cold step
 //! towards a pose goal begins from a template of an earlier cold start
 //! ([`crate::template`]) when one is near; when there is no usable plan,
-//! or the plan parks the robot short of the goal (the turn-in-place
-//! stationary point), solves from rolled-out guesses follow
-//! ([`RestartTuning`]); and when every solve fails the previous plan's
-//! next step is replayed, then a stop.
+//! solves from rolled-out guesses follow ([`RestartTuning`]); and when
+//! every solve fails the previous plan's next step is replayed, then a
+//! stop.
 
 use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::{Duration, Instant};
@@ -53,8 +52,6 @@ pub(super) struct Solve {
     fallback: Option<Fallback>,
     warm: Solution,
     guess: Vec<f64>,
-    /// Steps left before restarts are tried again on a parked plan.
-    restart_cooldown: usize,
     /// Steps answered by [`Solve::skip`] since the warm source was stored:
     /// the warm start must move that many more intervals.
     skipped: usize,
@@ -81,7 +78,6 @@ impl Solve {
             fallback: None,
             warm: Solution::default(),
             guess: vec![0.0; BLOCK * config.mpc.horizon],
-            restart_cooldown: 0,
             skipped: 0,
             goal: None,
             templates: Arc::new(Mutex::new(Templates::with_tuning(tuning.templates))),
@@ -124,11 +120,10 @@ impl Solve {
         Ok(true)
     }
 
-    /// Forgets the warm start, the fallback and the restarts' cool-down.
+    /// Forgets the warm start and the fallback.
     pub(super) fn forget(&mut self) {
         self.warm_source = None;
         self.fallback = None;
-        self.restart_cooldown = 0;
         self.skipped = 0;
         self.goal = None;
     }
@@ -236,15 +231,10 @@ impl Solve {
             }
         }
         // Restart from rolled-out guesses when there is no usable warm
-        // solution, or when it parks the robot short of the goal.
-        let restart = match &attempts.best {
-            Some((_, sol)) if restart_tuning.enabled && self.is_stuck(&sol.x, restart_tuning) => {
-                self.restart_cooldown = self.restart_cooldown.saturating_sub(1);
-                self.restart_cooldown == 0
-            }
-            Some(_) => false,
-            None => true,
-        };
+        // solution. A usable one that parks the robot short of the goal is
+        // kept: restarting from it changed no outcome over seven draws and
+        // cost up to 7 % more solves (docs/decisions/rule-families.md).
+        let restart = attempts.best.is_none();
         if restart {
             let min_solve = Duration::from_secs_f64(tuning.solve.min_restart_solve_ms / 1e3);
             let mut last_solve = Duration::ZERO;
@@ -272,11 +262,6 @@ impl Solve {
                 )?;
                 last_solve = report.solve_time;
                 attempts.record(&report, self.solver.solution());
-            }
-            if let Some((_, sol)) = &attempts.best {
-                if self.is_stuck(&sol.x, restart_tuning) {
-                    self.restart_cooldown = restart_tuning.cooldown_steps;
-                }
             }
         }
 

@@ -157,24 +157,19 @@ impl SolveTuning {
     }
 }
 
-/// Restarts from rolled-out guesses when the plan parks the robot short of
-/// the goal (the turn-in-place stationary point of the terminal cost).
+/// Restarts from rolled-out guesses when a step has no usable plan: the
+/// guesses are solved in order of promise until one moves the object (a
+/// plan that parks it, as at the terminal cost's turn-in-place stationary
+/// point, does not count).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct RestartTuning {
-    /// Whether a parked plan starts a restart round at all (a step with no
-    /// usable plan always does). Default on.
-    pub enabled: bool,
     /// A plan is parked when it moves the object less than this over the
     /// whole horizon, m... Default 0.02.
     pub stuck_motion: f64,
     /// ...while the object is farther than this from the goal, m.
     /// Default 0.05.
     pub stuck_distance: f64,
-    /// Control steps to wait after a restart round that found nothing
-    /// better, so that a goal the MPC cannot reach does not cost a full
-    /// deadline on every step. Default 10.
-    pub cooldown_steps: usize,
     /// Bearing of the goal from the robot's heading, rad, beyond which the
     /// guess turning towards it is tried first. Default 0.2.
     pub turn_first_bearing: f64,
@@ -186,10 +181,8 @@ pub struct RestartTuning {
 impl Default for RestartTuning {
     fn default() -> Self {
         Self {
-            enabled: true,
             stuck_motion: 0.02,
             stuck_distance: 0.05,
-            cooldown_steps: 10,
             turn_first_bearing: 0.2,
             guess_speed_fraction: 0.5,
         }
@@ -204,12 +197,6 @@ impl RestartTuning {
             self.stuck_distance,
             0.0,
             10.0,
-        )?;
-        check_count(
-            "tuning.restart.cooldown_steps",
-            self.cooldown_steps,
-            0,
-            10_000,
         )?;
         check_range(
             "tuning.restart.turn_first_bearing",
