@@ -207,7 +207,7 @@ impl Flow {
 /// past its budget is cut to a slice ([`Queue::slice_ms`]): every Plan,
 /// and the steps of busy sessions. A session's first step (a cold start,
 /// the longest kind) is not cut. A robot's step that arrives while such
-/// work or a first step runs stops it at the solver's next iteration
+/// sliced work runs stops it at the solver's next iteration
 /// ([`Queue::preempted_by`]).
 #[derive(Default)]
 struct Queue {
@@ -365,7 +365,9 @@ impl Queue {
 
     /// The running request to stop now because a step of `lane` arrived:
     /// one cut to a slice (a Plan, or a flooding session's step, on a
-    /// shared worker) when the arrival is a step of a robot at its control
+    /// shared worker; not a newcomer's first step, whose stop cost a fleet
+    /// starting together one missed step per robot,
+    /// docs/decisions/preemption.md) when the arrival is a step of a robot at its control
     /// rate (the first class of [`Queue`]). The slice bounds how long such
     /// work holds the worker when it has the CPU to itself; when the
     /// machine is busy (another process on the cores) an iteration takes
@@ -376,20 +378,8 @@ impl Queue {
         let robot_step = step && matches!(lane, Lane::Session(_)) && !self.busy(lane);
         self.running
             .as_ref()
-            .filter(|r| robot_step && r.lane != lane && (r.sliced || self.first_step(r)))
+            .filter(|r| robot_step && r.lane != lane && r.sliced)
             .map(|r| r.id)
-    }
-
-    /// Whether `r` is its session's first step: a cold start, not cut to a
-    /// slice (cutting every one cost robots ramping up together their
-    /// first plans), but stopped for a robot already running
-    /// ([`Queue::preempted_by`]): the newcomer's next step goes on warm
-    /// from where it stopped.
-    fn first_step(&self, r: &Running) -> bool {
-        let Lane::Session(s) = r.lane else {
-            return false;
-        };
-        r.step && self.sessions.get(&s).is_some_and(|f| f.load.steps() == 0)
     }
 
     /// When the running one-shot request ends at the latest.
@@ -1434,14 +1424,16 @@ mod tests {
         assert_eq!(start(&mut sim), 7);
         assert_eq!(sim.q.preempted_by(Lane::Session(4), true), Some(7));
         assert!(sim.q.finished(7, sim.now).is_some());
-        // A newcomer's first (cold) step is stopped for a running robot...
+        // A newcomer's first (cold) step is not stopped for a running
+        // robot (stopping it cost every robot of a fleet starting together
+        // a missed first step: docs/decisions/preemption.md)...
         sim.wait(100);
         sim.push(200, Lane::Session(2), step(2));
         assert_eq!(start(&mut sim), 200);
-        assert_eq!(sim.q.preempted_by(Lane::Session(4), true), Some(200));
+        assert_eq!(sim.q.preempted_by(Lane::Session(4), true), None);
         assert!(sim.q.finished(200, sim.now).is_some());
-        // ...but a robot's later step (not sliced: session 2 does not
-        // flood) is not stopped by another robot's.
+        // ...nor is a robot's later step (not sliced: session 2 does not
+        // flood).
         sim.wait(100);
         sim.push(201, Lane::Session(2), step(2));
         assert_eq!(start(&mut sim), 201);
