@@ -122,7 +122,7 @@ mod solver;
 pub use options::{
     HessianMode, LinearSolver, MuStrategy, OptionValue, Options, STRUCTURED_PIVOT_TOLERANCE,
 };
-pub use solver::{watch_cancel_flag, Solver};
+pub use solver::{cancel_requested, watch_cancel_flag, Solver};
 
 use std::time::Duration;
 

@@ -28,7 +28,9 @@ pub fn watch_cancel_flag(flag: Option<std::sync::Arc<std::sync::atomic::AtomicBo
     CANCEL.with(|c| *c.borrow_mut() = flag);
 }
 
-fn cancel_requested() -> bool {
+/// Whether the flag this thread watches ([`watch_cancel_flag`]) is set: the caller of the
+/// solves has gone, so a step made of several solves starts no more of them.
+pub fn cancel_requested() -> bool {
     CANCEL.with(|c| {
         c.borrow()
             .as_ref()

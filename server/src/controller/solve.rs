@@ -239,6 +239,12 @@ impl Solve {
             let min_solve = Duration::from_secs_f64(tuning.solve.min_restart_solve_ms / 1e3);
             let mut last_solve = Duration::ZERO;
             for turn in guess_order(&x0, goal, restart_tuning) {
+                // A caller that has gone (the worker's cancel flag) stops
+                // the step, not only its running solve: each restart would
+                // stop at its first iteration, but after its set-up.
+                if freepush_ipopt::cancel_requested() {
+                    break;
+                }
                 let left = deadline.saturating_duration_since(Instant::now());
                 // Stop at the first plan that moves the box: the guesses are
                 // ordered by promise, and every further solve delays the other

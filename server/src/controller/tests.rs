@@ -255,3 +255,32 @@ fn a_path_is_finished_as_a_pose_goal_on_its_end_over_its_last_metres_only_when_a
         assert!(out.path.is_some_and(|s| (s.remaining - 0.4).abs() < 1e-9));
     }
 }
+
+#[test]
+fn a_step_whose_caller_has_gone_starts_no_more_solves() {
+    use std::sync::atomic::AtomicBool;
+    use std::sync::Arc;
+    let state: State = [0.0; NX];
+    let goal = [1.5, 0.0, 0.0];
+    let mut c = Controller::new(Config::default()).unwrap();
+    let out = c.step(&state, goal).unwrap();
+    assert!(out.solves >= 1, "{out:?}");
+    // The worker's flag, set by a cancel: the warm solve stops at its
+    // first iteration, and no restart follows it.
+    freepush_ipopt::watch_cancel_flag(Some(Arc::new(AtomicBool::new(true))));
+    let cancelled = c.step(&state, goal);
+    freepush_ipopt::watch_cancel_flag(None);
+    let cancelled = cancelled.unwrap();
+    assert_eq!(
+        cancelled.solves, 1,
+        "{} solves in {:?}",
+        cancelled.solves, cancelled.solve_time
+    );
+    assert_ne!(cancelled.source, CommandSource::Plan);
+    // A cold step cancelled from the start solves nothing.
+    let mut cold = Controller::new(Config::default()).unwrap();
+    freepush_ipopt::watch_cancel_flag(Some(Arc::new(AtomicBool::new(true))));
+    let out = cold.step(&state, goal);
+    freepush_ipopt::watch_cancel_flag(None);
+    assert_eq!(out.unwrap().solves, 0);
+}
