@@ -3,12 +3,13 @@
 //! sliding window of control periods and plans the next solves with it.
 
 use freepush_model::params::{check_range, ParamError};
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 use crate::mpc::check_count;
 
 /// Settings of the friction estimator (`adaptation` in a configuration).
-#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct AdaptationSettings {
     /// Fit μ_g online and plan with the estimate. Default false: on the
     /// physics plant with ±20 % mismatch every goal was reached either

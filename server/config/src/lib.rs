@@ -24,16 +24,22 @@ pub use mpc::{HessianStrategy, LinearSolver, MpcMode, MpcSettings, MAX_DELAY_PER
 pub use path::{BoxPath, PathFinish, PathStatus, PathTracker};
 
 use freepush_proto::v1 as pb;
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 /// Everything a controller needs: the robot, the box, the MPC settings and
 /// the online friction adaptation.
 /// This is the configuration `C` of the JSON interface.
 ///
-/// It serialises (the effective configuration) but reads only through its
-/// partial form, [`parse_partial`] then [`Config::from_proto`], so that
-/// there is one schema and one place defaults are filled in.
-#[derive(Debug, Clone, PartialEq, Serialize, Default)]
+/// It serialises (the effective configuration); what users write reads
+/// only through its partial form, [`parse_partial`] then
+/// [`Config::from_proto`], so that there is one schema and one place
+/// defaults are filled in and ranges checked. It also deserialises, but
+/// only from the complete form [`Serialize`] writes (every field, nothing
+/// unknown) and without a check: that is how a checked configuration
+/// crosses a process boundary as itself (the server's front to its solver
+/// workers, [`to_wire`] and [`from_wire`]).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
+#[serde(deny_unknown_fields)]
 pub struct Config {
     pub robot: RobotParams,
     pub object: ObjectParams,
@@ -158,6 +164,20 @@ impl Config {
     }
 }
 
+/// A checked domain value (a [`Config`], [`SessionSettings`], a path) as
+/// the bytes that carry it across a process boundary: its complete JSON,
+/// every double to the bit (serde_json's `float_roundtrip`).
+pub fn to_wire<T: Serialize>(value: &T) -> Vec<u8> {
+    serde_json::to_vec(value).expect("domain values serialise")
+}
+
+/// The value [`to_wire`] wrote, as it was: nothing is checked again, so
+/// the bytes must come from [`to_wire`] of a checked value. An error is a
+/// protocol error (other versions on the two sides), not a user's.
+pub fn from_wire<T: serde::de::DeserializeOwned>(bytes: &[u8]) -> Result<T, serde_json::Error> {
+    serde_json::from_slice(bytes)
+}
+
 /// Parses the partial form of a JSON configuration: fields absent in the
 /// text stay unset.
 pub fn parse_partial(text: &str) -> Result<pb::Config, ParamError> {
@@ -179,7 +199,7 @@ pub fn json_error(e: serde_path_to_error::Error<serde_json::Error>) -> ParamErro
 /// (> 2 cm away, no closer over a second) once its route had ended beside
 /// it, typically having passed the goal, which free pushing cannot bring
 /// it back to (docs/decisions/miss.md).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Default)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
 #[serde(rename_all = "snake_case")]
 pub enum OnMiss {
     /// A new route from where the box stopped loops round to the goal
@@ -192,8 +212,11 @@ pub enum OnMiss {
     Stop,
 }
 
-/// Settings of one control session, beside its [`Config`].
-#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+/// Settings of one control session, beside its [`Config`]. Like
+/// [`Config`], it deserialises only its complete form, unchecked (users'
+/// settings are checked by `convert::SessionSetup`).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct SessionSettings {
     /// Object distance to the goal that counts as reached, m. Default 0.05
     /// (the benchmarks' success radius). A route's finish slows a box that
@@ -304,6 +327,48 @@ mod tests {
         assert_eq!(c.terminal_stage_weight(), 0.5);
         let e = Config::from_json(r#"{"mpc": {"route_terminal_weight": -1}}"#).unwrap_err();
         assert_eq!(e.field, "mpc.route_terminal_weight");
+    }
+
+    #[test]
+    fn checked_values_cross_the_wire_as_themselves() {
+        let mut c = Config::default();
+        c.mpc.hessian = HessianStrategy::LimitedMemory;
+        c.mpc.min_push_force = Some(0.5);
+        c.mpc.route_cruise_speed = Some(0.25);
+        c.object.inertia = Some(0.07);
+        c.adaptation.enabled = true;
+        // Doubles whose shortest decimal form a lossy parser gets wrong in
+        // the last bit, and every bit pattern of a sweep.
+        c.mpc.dt = 0.1 + 0.2;
+        c.robot.radius = f64::from_bits(0.27f64.to_bits() + 1);
+        let mut bits = 0x3fb9_9999_9999_999a_u64;
+        for _ in 0..2000 {
+            bits = bits
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            let x = f64::from_bits(0x3f00_0000_0000_0000 | (bits >> 12));
+            c.object.mu = x;
+            let back: Config = from_wire(&to_wire(&c)).unwrap();
+            assert_eq!(back.object.mu.to_bits(), x.to_bits(), "{x:e}");
+            assert_eq!(back, c);
+        }
+        let s = SessionSettings {
+            goal_tolerance: 0.03,
+            on_miss: OnMiss::Stop,
+            include_plan: true,
+            ..SessionSettings::default()
+        };
+        assert_eq!(from_wire::<SessionSettings>(&to_wire(&s)).unwrap(), s);
+        let p = BoxPath::new(
+            BoxPath::along_arcs([0.1, 0.2, 0.3], &[(1.0, 1.5), (-1.0, 1.5)]),
+            Some(0.7),
+            0.15,
+            PathFinish::Hold,
+        )
+        .unwrap();
+        assert_eq!(from_wire::<BoxPath>(&to_wire(&p)).unwrap(), p);
+        // Only the complete form reads: a partial one is a protocol error.
+        assert!(from_wire::<Config>(br#"{"mpc": {"horizon": 3}}"#).is_err());
     }
 
     #[test]

@@ -1,10 +1,10 @@
 //! Settings of the optimal control problem (docs/model.md section 5) and its solve.
 
 use freepush_model::params::{check_positive, check_range, ParamError};
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 /// How the OCP gives Ipopt the Hessian of the Lagrangian.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Default)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
 #[serde(rename_all = "snake_case")]
 pub enum HessianStrategy {
     /// Exact second derivatives (forward-over-reverse duals).
@@ -15,7 +15,7 @@ pub enum HessianStrategy {
 }
 
 /// Which linear solver factors Ipopt's KKT systems.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Default)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
 #[serde(rename_all = "snake_case")]
 pub enum LinearSolver {
     /// MUMPS, as Debian's Ipopt is built.
@@ -28,7 +28,7 @@ pub enum LinearSolver {
 }
 
 /// What the OCP lets the contact do (docs/model.md section 7).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Default)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
 #[serde(rename_all = "snake_case")]
 pub enum MpcMode {
     /// Free pushing, the paper's method: the box turns and slides on the
@@ -52,7 +52,8 @@ pub const MAX_DELAY_PERIODS: usize = 5;
 pub const MAX_ITER: u32 = 10_000;
 
 /// Settings of the optimal control problem and its solve.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct MpcSettings {
     /// Number of intervals N. Default 50 (the paper uses 30, which stalls
     /// short of goals off the pushing axis; docs/decisions/horizon.md). Range

@@ -25,7 +25,7 @@ pub const DEFAULT_PATH_SPEED: f64 = 0.15;
 pub const SHAPE_SPACING: f64 = 0.05;
 
 /// What happens at the end of a path.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum PathFinish {
     /// Stop and report the goal reached, as for a pose goal.
@@ -36,7 +36,13 @@ pub enum PathFinish {
 }
 
 /// A checked path: at least two waypoints, no zero-length segment.
-#[derive(Debug, Clone, PartialEq)]
+///
+/// It (de)serialises whole, derived arc lengths included, so that a
+/// checked path crosses a process boundary as itself (the server's front
+/// to its solver workers). Deserialising checks nothing: paths from users
+/// are made by [`BoxPath::new`] (through `freepush-config`'s conversion).
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct BoxPath {
     points: Vec<[f64; 2]>,
     /// Heading of the last waypoint, if given.
