@@ -5,7 +5,7 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
-use freepush_model::params::check_range;
+use freepush_model::params::{check_range, ParamError};
 use freepush_plant::PlantKind;
 use freepush_server::cli::{self, CliError};
 
@@ -168,12 +168,17 @@ fn run(cli: Cli) -> Result<bool, CliError> {
                 seed,
                 draws as usize,
             );
-            // The range of a session's goal_tolerance; an hour of simulated time.
-            check_range("--goal-tolerance", goal_tolerance, 0.001, 10.0)
-                .and_then(|()| check_range("--time-limit", time_limit, 0.1, 3600.0))
-                // The range of a session's max_reroute_travel.
-                .and_then(|()| check_range("--max-reroute-travel", max_reroute_travel, 0.0, 1000.0))
-                .map_err(|e| CliError::Input(e.to_string()))?;
+            // A session's own ranges, under the flags' names; an hour of
+            // simulated time.
+            freepush_server::config::SessionSettings {
+                goal_tolerance,
+                max_reroute_travel,
+                ..Default::default()
+            }
+            .validate()
+            .map_err(|e| ParamError::new(format!("--{}", e.field.replace('_', "-")), e.reason))
+            .and_then(|()| check_range("--time-limit", time_limit, 0.1, 3600.0))
+            .map_err(|e| CliError::Input(e.to_string()))?;
             if let Some(mu) = plant_contact_mu {
                 // The physics plant's own check, reported under the flag's name.
                 freepush_plant::PhysicsSettings {

@@ -300,8 +300,11 @@ pub fn run(
         controller.set_path(scenario.path.clone());
     }
     let error_of = |p: [f64; 3]| (p[0] - scenario.goal[0]).hypot(p[1] - scenario.goal[1]);
-    // Path scenarios end at the path's end, judged on the true box.
+    // Path scenarios end at the path's end, judged on the true box; the
+    // controller is told the progress of the box it is shown, as a
+    // session's front tells it.
     let mut tracker = PathTracker::new();
+    let mut observed = PathTracker::new();
     let mut done = |p: [f64; 3]| match &scenario.path {
         None => error_of(p) <= limits.tolerance,
         Some(path) => tracker.observe(path, [p[0], p[1]]).at_end(limits.tolerance),
@@ -317,7 +320,10 @@ pub fn run(
         let estimate = model.estimate(&obs, previous.as_ref().map(|(o, e)| (o, e)));
         let output = match &scenario.path {
             None => controller.step(&estimate.state, scenario.goal)?,
-            Some(_) => controller.step_path(&estimate.state)?,
+            Some(path) => {
+                let status = observed.observe(path, Controller::path_box(&model, &estimate.state));
+                controller.step_path(&estimate.state, status)?
+            }
         };
         let step_time = started.elapsed();
         let object = plant.object_pose();

@@ -53,11 +53,14 @@ fn same_plans_within(name: &str, c: Config, route: Option<Arc<BoxPath>>, loose: 
     let mut mumps = controller(&c, LinearSolver::Mumps, route.as_ref());
     let mut ours = controller(&c, LinearSolver::Structured, route.as_ref());
     let mut state = START;
+    let mut tracker = freepush_server::config::PathTracker::new();
+    let model = c.model();
     for step in 0..4 {
-        let (a, b) = if route.is_some() {
+        let (a, b) = if let Some(route) = &route {
+            let status = tracker.observe(route, Controller::path_box(&model, &state));
             (
-                mumps.step_path(&state).unwrap(),
-                ours.step_path(&state).unwrap(),
+                mumps.step_path(&state, status).unwrap(),
+                ours.step_path(&state, status).unwrap(),
             )
         } else {
             (

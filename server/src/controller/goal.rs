@@ -124,8 +124,9 @@ enum Route {
 /// steps, and the route of the last pose goal.
 #[derive(Debug)]
 pub(super) struct Goals {
-    /// The path of path steps and the box's progress on it.
-    path: Option<(Arc<BoxPath>, PathTracker)>,
+    /// The path of path steps (the box's progress on it is the caller's:
+    /// [`super::Controller::step_path`]).
+    path: Option<Arc<BoxPath>>,
     /// The pose goal of the last route step.
     route_goal: Option<[f64; 3]>,
     route: Route,
@@ -159,18 +160,11 @@ impl Goals {
     }
 
     pub(super) fn set_path(&mut self, path: Option<Arc<BoxPath>>) {
-        self.path = path.map(|p| (p, PathTracker::new()));
+        self.path = path;
     }
 
     pub(super) fn path(&self) -> Option<&Arc<BoxPath>> {
-        self.path.as_ref().map(|(p, _)| p)
-    }
-
-    /// Progress along the path starts again.
-    pub(super) fn restart_path(&mut self) {
-        if let Some((_, tracker)) = &mut self.path {
-            *tracker = PathTracker::new();
-        }
+        self.path.as_ref()
     }
 
     /// Forgets the route of the pose goal.
@@ -181,11 +175,10 @@ impl Goals {
         self.reroute_travel = 0.0;
     }
 
-    /// A path step's target: the box at `object` on the path; `None`
+    /// A path step's target: the box at `status` on the path; `None`
     /// without a path.
-    pub(super) fn path_target(&mut self, config: &Config, object: [f64; 3]) -> Option<Tracking> {
-        let (path, tracker) = self.path.as_mut()?;
-        let status = tracker.observe(path, [object[0], object[1]]);
+    pub(super) fn path_target(&self, config: &Config, status: PathStatus) -> Option<Tracking> {
+        let path = self.path.as_ref()?;
         Some(Tracking {
             path: path.clone(),
             status,

@@ -18,7 +18,7 @@
 use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::Instant;
 
-use freepush_config::BoxPath;
+use freepush_config::{BoxPath, PathStatus};
 use freepush_ipopt::{HessianMode, OptionValue, Options};
 use freepush_model::State;
 
@@ -151,10 +151,17 @@ impl Controller {
     }
 
     /// One control step along the path of [`Controller::set_path`] (an
-    /// error without one).
-    pub fn step_path(&mut self, state: &State) -> Result<StepOutput, ControllerError> {
-        let object = self.solve.problem().model().object_pose(state);
-        let Some(tracking) = self.goals.path_target(&self.config, object) else {
+    /// error without one), the box at `status` on it. The progress is the
+    /// session's, tracked once where its goal is judged (the server's front,
+    /// a closed-loop run): a [`freepush_config::PathTracker`] of the path,
+    /// restarted with it, observing the box of every state it is given
+    /// ([`Controller::path_box`]).
+    pub fn step_path(
+        &mut self,
+        state: &State,
+        status: PathStatus,
+    ) -> Result<StepOutput, ControllerError> {
+        let Some(tracking) = self.goals.path_target(&self.config, status) else {
             return Err(ControllerError::Config(freepush_model::ParamError::new(
                 "path",
                 "a path step needs a path",
@@ -293,8 +300,9 @@ impl Controller {
         out
     }
 
-    /// Sets the path that [`Controller::step_path`] follows (progress
-    /// starts again); `None` forgets it. The next step starts cold.
+    /// Sets the path that [`Controller::step_path`] follows (its caller's
+    /// progress on it starts again); `None` forgets it. The next step
+    /// starts cold.
     pub fn set_path(&mut self, path: Option<Arc<BoxPath>>) {
         self.reset();
         self.goals.set_path(path);
@@ -302,6 +310,14 @@ impl Controller {
 
     pub fn path(&self) -> Option<&Arc<BoxPath>> {
         self.goals.path()
+    }
+
+    /// The box position a path's progress is tracked on for `state`: the
+    /// box of the state the controller plans from (the observed box
+    /// brought onto the contact), `[x, y]`.
+    pub fn path_box(model: &freepush_model::Model, state: &State) -> [f64; 2] {
+        let object = model.object_pose(state);
+        [object[0], object[1]]
     }
 
     pub fn config(&self) -> &Config {
@@ -379,6 +395,20 @@ impl Controller {
         self.solve.templates()
     }
 
+    /// Takes a session's settings: its goal tolerance and miss rule
+    /// ([`Controller::set_goal_tolerance`], [`Controller::set_miss_rule`]).
+    /// `settings` are checked ones (the front's conversion ran
+    /// [`freepush_config::SessionSettings::validate`]): they are not checked
+    /// again.
+    pub fn set_session(&mut self, settings: &freepush_config::SessionSettings) {
+        debug_assert_eq!(settings.validate(), Ok(()));
+        self.goal_tolerance = settings.goal_tolerance;
+        self.miss = MissRule {
+            on_miss: settings.on_miss,
+            max_reroute_travel: settings.max_reroute_travel,
+        };
+    }
+
     /// Sets the object distance to the goal that counts as reached, m (the
     /// session's `goal_tolerance`; by default its default): a route's finish
     /// slows a box that would pass farther than that beside the goal
@@ -425,7 +455,7 @@ impl Controller {
         Ok(())
     }
 
-    /// Forgets the previous plan, the progress along the path, the
+    /// Forgets the previous plan, the route, the
     /// friction estimate (the box may be another), the commands in flight
     /// and the delay estimate (the robot may be another): the next step
     /// starts cold, with the configured friction and delay.
@@ -436,7 +466,6 @@ impl Controller {
         if self.config.adaptation.enabled {
             self.solve.set_friction_mu(self.config.object.mu);
         }
-        self.goals.restart_path();
     }
 
     /// Forgets what the solver's problem instance had (warm start,

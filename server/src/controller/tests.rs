@@ -250,7 +250,9 @@ fn a_path_is_finished_as_a_pose_goal_on_its_end_over_its_last_metres_only_when_a
         tuning.path.finish_length = finish_length;
         let mut c = Controller::with_tuning(config.clone(), tuning).unwrap();
         c.set_path(Some(path.clone()));
-        let out = c.step_path(&start).unwrap();
+        let status = freepush_config::PathTracker::new()
+            .observe(&path, Controller::path_box(&config.model(), &start));
+        let out = c.step_path(&start, status).unwrap();
         assert_eq!(c.goals.route_goal(), routed, "{finish_length}");
         assert!(out.path.is_some_and(|s| (s.remaining - 0.4).abs() < 1e-9));
     }

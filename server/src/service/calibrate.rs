@@ -127,7 +127,12 @@ async fn run(pool: &Arc<Pool>, index: usize, solver: LinearSolver) -> Result<Vec
     let which = SOLVERS.iter().position(|&s| s == solver).unwrap_or(0);
     let session = SESSION_BASE + (index * SOLVERS.len() + which) as u64;
     let pin = pool
-        .open_on(index, session, config.to_proto())
+        .open_on(
+            index,
+            session,
+            &config,
+            &freepush_config::SessionSettings::default(),
+        )
         .await
         .map_err(|e| e.to_string())?;
     let mut previous: Option<(Observation, ContactEstimate)> = None;

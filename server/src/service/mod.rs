@@ -215,7 +215,8 @@ impl FreePush for FreePushService {
         let body = ctx
             .pool
             .call_any(request::Body::Plan(protocol::PlanCall {
-                config: Some(convert::config_to_proto(&input.config)),
+                config: freepush_config::to_wire(&input.config),
+                budget_ms: input.config.mpc.deadline_ms,
                 state: input.state.to_vec(),
                 goal: input.goal.0.to_vec(),
             }))

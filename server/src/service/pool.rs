@@ -37,7 +37,7 @@ use tokio::io::AsyncWriteExt;
 use tokio::process::{Child, Command};
 use tokio::sync::{mpsc, oneshot, watch};
 
-use freepush_config::LinearSolver;
+use freepush_config::{Config, LinearSolver, SessionSettings};
 
 use super::capacity::{self, BusyWindow, IntervalCosts, Refusal, SessionLoad, WorkerLoad};
 use super::protocol::{self as wire, request, response};
@@ -58,7 +58,6 @@ pub enum WorkerError {
     Failed {
         kind: wire::FailureKind,
         message: String,
-        field: String,
     },
 }
 
@@ -67,17 +66,6 @@ impl From<WorkerError> for tonic::Status {
         match e {
             WorkerError::Gone(m) => tonic::Status::unavailable(m),
             WorkerError::AtCapacity(r) => tonic::Status::resource_exhausted(r.to_string()),
-            WorkerError::Failed {
-                kind: wire::FailureKind::InvalidArgument,
-                field,
-                message,
-            } => super::convert::invalid_argument(freepush_model::ParamError::new(
-                format!("config.{field}"),
-                message
-                    .strip_prefix(&format!("{field}: "))
-                    .unwrap_or(&message)
-                    .to_string(),
-            )),
             WorkerError::Failed { message, .. } => tonic::Status::internal(message),
         }
     }
@@ -483,16 +471,13 @@ fn cut_to_slice(body: &mut request::Body, slice_ms: f64) {
 
 /// Caps the solve budget of a Plan to `cap_ms`.
 fn cap_plan_budget(p: &mut wire::PlanCall, cap_ms: f64) {
-    if let Some(m) = p.config.as_mut().and_then(|c| c.mpc.as_mut()) {
-        let given = m.deadline_ms.unwrap_or(f64::INFINITY);
-        if given > cap_ms {
-            tracing::debug!(
-                deadline_ms = given,
-                cap_ms,
-                "plan on a worker with live sessions: budget cut to a slice"
-            );
-            m.deadline_ms = Some(cap_ms);
-        }
+    if p.budget_ms > cap_ms {
+        tracing::debug!(
+            deadline_ms = p.budget_ms,
+            cap_ms,
+            "plan on a worker with live sessions: budget cut to a slice"
+        );
+        p.budget_ms = cap_ms;
     }
 }
 
@@ -583,33 +568,10 @@ impl Drop for Pin {
 }
 
 /// The load a session of `config` puts on a worker, opened at `now`: its
-/// horizon, period and linear solver, the defaults where the configuration
-/// leaves them.
-fn session_load(config: &freepush_proto::v1::Config, now: Instant) -> SessionLoad {
-    let defaults = freepush_config::MpcSettings::default();
-    let mpc = config.mpc.as_ref();
-    let solver = match mpc.map(|m| freepush_proto::v1::LinearSolver::try_from(m.linear_solver)) {
-        Some(Ok(freepush_proto::v1::LinearSolver::Structured)) => LinearSolver::Structured,
-        Some(Ok(freepush_proto::v1::LinearSolver::Mumps)) => LinearSolver::Mumps,
-        _ => defaults.linear_solver,
-    };
-    SessionLoad::new(
-        now,
-        mpc.and_then(|m| m.horizon)
-            .unwrap_or(defaults.horizon as u32),
-        mpc.and_then(|m| m.dt).unwrap_or(defaults.dt),
-        solver,
-    )
-}
-
-/// A session's step budget, ms: its `mpc.deadline_ms`, or the default the
-/// worker's controller will use when the configuration leaves it out.
-fn session_budget_ms(config: &freepush_proto::v1::Config) -> f64 {
-    config
-        .mpc
-        .as_ref()
-        .and_then(|m| m.deadline_ms)
-        .unwrap_or(freepush_config::MpcSettings::default().deadline_ms)
+/// horizon, period and linear solver.
+fn session_load(config: &Config, now: Instant) -> SessionLoad {
+    let mpc = &config.mpc;
+    SessionLoad::new(now, mpc.horizon as u32, mpc.dt, mpc.linear_solver)
 }
 
 impl Pool {
@@ -727,15 +689,15 @@ impl Pool {
     pub async fn open_session(
         self: &Arc<Self>,
         session: u64,
-        config: freepush_proto::v1::Config,
-        settings: &freepush_config::SessionSettings,
+        config: &Config,
+        settings: &SessionSettings,
     ) -> Result<Pin, WorkerError> {
-        let budget_ms = session_budget_ms(&config);
+        let budget_ms = config.mpc.deadline_ms;
         let slot = {
             let _placing = lock(&self.placing);
             let now = Instant::now();
             let cost = self.interval_costs();
-            let load = session_load(&config, now);
+            let load = session_load(config, now);
             let loads: Vec<WorkerLoad> = self
                 .slots
                 .iter()
@@ -748,7 +710,7 @@ impl Pool {
             lock(&slot.queue).open(session, budget_ms, load);
             slot
         };
-        self.pin(slot, session, config, Some(settings)).await
+        self.pin(slot, session, config, settings).await
     }
 
     /// Opens `session` on worker `index` whatever its load (the start-up
@@ -757,12 +719,13 @@ impl Pool {
         self: &Arc<Self>,
         index: usize,
         session: u64,
-        config: freepush_proto::v1::Config,
+        config: &Config,
+        settings: &SessionSettings,
     ) -> Result<Pin, WorkerError> {
         let slot = self.slots[index].clone();
-        let load = session_load(&config, Instant::now());
-        lock(&slot.queue).open(session, session_budget_ms(&config), load);
-        self.pin(slot, session, config, None).await
+        let load = session_load(config, Instant::now());
+        lock(&slot.queue).open(session, config.mpc.deadline_ms, load);
+        self.pin(slot, session, config, settings).await
     }
 
     /// Sets the mean step time per horizon interval of `solver`, ms (what
@@ -772,14 +735,14 @@ impl Pool {
     }
 
     /// Pins `session`, already booked on `slot`'s queue, and opens its
-    /// controller there (with the session's goal tolerance and miss rule,
-    /// if given).
+    /// controller there with the session's checked configuration and
+    /// settings.
     async fn pin(
         self: &Arc<Self>,
         slot: Arc<Slot>,
         session: u64,
-        config: freepush_proto::v1::Config,
-        settings: Option<&freepush_config::SessionSettings>,
+        config: &Config,
+        settings: &SessionSettings,
     ) -> Result<Pin, WorkerError> {
         let (generation, pid) = match lock(&slot.live).as_ref() {
             Some(l) => (l.generation, l.pid),
@@ -796,12 +759,8 @@ impl Pool {
         match pin
             .call(request::Body::Open(wire::Open {
                 session,
-                config: Some(config),
-                goal_tolerance: settings.map(|s| s.goal_tolerance),
-                on_miss: settings.map_or(0, |s| {
-                    freepush_config::convert::on_miss_to_proto(s.on_miss) as i32
-                }),
-                max_reroute_travel: settings.map(|s| s.max_reroute_travel),
+                config: freepush_config::to_wire(config),
+                settings: freepush_config::to_wire(settings),
             }))
             .await?
         {
@@ -931,12 +890,9 @@ impl Pool {
                 cut_to_slice(&mut body, slice);
             }
             let budget = match &body {
-                request::Body::Plan(p) => p
-                    .config
-                    .as_ref()
-                    .and_then(|c| c.mpc.as_ref())
-                    .and_then(|m| m.deadline_ms)
-                    .map(|ms| Duration::from_secs_f64(ms.clamp(0.0, 1e7) / 1e3)),
+                request::Body::Plan(p) => {
+                    Some(Duration::from_secs_f64(p.budget_ms.clamp(0.0, 1e7) / 1e3))
+                }
                 _ => None,
             };
             let frame = wire::frame(&wire::Request {
@@ -1017,7 +973,6 @@ fn unexpected(body: &response::Body) -> WorkerError {
     WorkerError::Failed {
         kind: wire::FailureKind::Internal,
         message: format!("unexpected worker answer: {body:?}"),
-        field: String::new(),
     }
 }
 
@@ -1153,13 +1108,11 @@ async fn supervise(
                                     kind: wire::FailureKind::try_from(f.kind)
                                         .unwrap_or(wire::FailureKind::Internal),
                                     message: f.message,
-                                    field: f.field,
                                 }),
                                 Some(b) => Ok(b),
                                 None => Err(WorkerError::Failed {
                                     kind: wire::FailureKind::Internal,
                                     message: "empty worker answer".into(),
-                                    field: String::new(),
                                 }),
                             };
                             let _ = w.send(reply);
@@ -1288,21 +1241,13 @@ mod tests {
     fn open(session: u64) -> request::Body {
         request::Body::Open(wire::Open {
             session,
-            config: None,
-            goal_tolerance: None,
             ..Default::default()
         })
     }
 
     fn plan(deadline_ms: f64) -> request::Body {
         request::Body::Plan(wire::PlanCall {
-            config: Some(freepush_proto::v1::Config {
-                mpc: Some(freepush_proto::v1::MpcSettings {
-                    deadline_ms: Some(deadline_ms),
-                    ..Default::default()
-                }),
-                ..Default::default()
-            }),
+            budget_ms: deadline_ms,
             ..Default::default()
         })
     }
@@ -1498,25 +1443,6 @@ mod tests {
     }
 
     #[test]
-    fn a_session_without_a_deadline_is_booked_at_the_controllers_default() {
-        let default = freepush_config::MpcSettings::default().deadline_ms;
-        assert_eq!(session_budget_ms(&Default::default()), default);
-        let no_deadline = freepush_proto::v1::Config {
-            mpc: Some(Default::default()),
-            ..Default::default()
-        };
-        assert_eq!(session_budget_ms(&no_deadline), default);
-        let given = freepush_proto::v1::Config {
-            mpc: Some(freepush_proto::v1::MpcSettings {
-                deadline_ms: Some(20.0),
-                ..Default::default()
-            }),
-            ..Default::default()
-        };
-        assert_eq!(session_budget_ms(&given), 20.0);
-    }
-
-    #[test]
     fn plans_on_a_worker_with_sessions_get_half_the_tightest_budget() {
         let mut q = Queue::default();
         assert_eq!(q.slice_ms(Lane::OneShot), None);
@@ -1532,20 +1458,14 @@ mod tests {
         let request::Body::Plan(p) = &body else {
             unreachable!()
         };
-        assert_eq!(
-            p.config.as_ref().unwrap().mpc.as_ref().unwrap().deadline_ms,
-            Some(25.0)
-        );
+        assert_eq!(p.budget_ms, 25.0);
         // A shorter budget stays.
         let mut body = plan(10.0);
         cut_to_slice(&mut body, 25.0);
         let request::Body::Plan(p) = &body else {
             unreachable!()
         };
-        assert_eq!(
-            p.config.as_ref().unwrap().mpc.as_ref().unwrap().deadline_ms,
-            Some(10.0)
-        );
+        assert_eq!(p.budget_ms, 10.0);
     }
 
     #[test]

@@ -4,11 +4,15 @@
 //! stdout. Every request carries an id echoed by its response; a worker
 //! answers its requests in order, one at a time. `Close` has no response.
 //!
-//! Configurations travel as the canonical `freepush.v1.Config` of the
-//! checked [`crate::Config`] (every field set, see
-//! [`super::convert::config_to_proto`]), once per session or Plan call;
-//! states, goals and results as packed doubles. Doubles keep their bits.
+//! What the front checked crosses as the checked domain value itself, not
+//! as a message to check again: a session's [`crate::Config`] and
+//! [`freepush_config::SessionSettings`] once, when it opens, a Plan's
+//! configuration with the call, and a path ([`freepush_config::BoxPath`])
+//! once per change, each as the bytes of [`freepush_config::to_wire`]
+//! (read back by [`freepush_config::from_wire`], unchecked). States,
+//! goals and results travel as packed doubles. Doubles keep their bits.
 
+use freepush_config::PathStatus;
 use freepush_proto::v1 as pb;
 
 /// Frames larger than this are a protocol error (a plan at the largest
@@ -60,17 +64,13 @@ pub struct Cancel {
 pub struct Open {
     #[prost(uint64, tag = "1")]
     pub session: u64,
-    #[prost(message, optional, tag = "2")]
-    pub config: Option<pb::Config>,
-    /// The session's goal tolerance, m (unset: the default).
-    #[prost(double, optional, tag = "3")]
-    pub goal_tolerance: Option<f64>,
-    /// The session's `on_miss` (a `pb::OnMiss`; unspecified: the default).
-    #[prost(int32, tag = "4")]
-    pub on_miss: i32,
-    /// The session's `max_reroute_travel`, m (unset: the default).
-    #[prost(double, optional, tag = "5")]
-    pub max_reroute_travel: Option<f64>,
+    /// The session's checked [`crate::Config`] ([`freepush_config::to_wire`]).
+    #[prost(bytes = "vec", tag = "2")]
+    pub config: Vec<u8>,
+    /// The session's checked [`freepush_config::SessionSettings`] (its goal
+    /// tolerance and miss rule are the controller's).
+    #[prost(bytes = "vec", tag = "3")]
+    pub settings: Vec<u8>,
 }
 
 #[derive(Clone, PartialEq, prost::Message)]
@@ -101,13 +101,52 @@ pub struct Step {
     /// is unbroken (the delay estimate compares consecutive ones).
     #[prost(bool, tag = "7")]
     pub contiguous: bool,
-    /// Follow the session's path instead of going to `goal`.
-    #[prost(bool, tag = "30")]
-    pub follow_path: bool,
-    /// A new path for the session (canonical message), sent with the
-    /// first step after it changes.
-    #[prost(message, optional, tag = "31")]
-    pub path: Option<pb::Path>,
+    /// Set for a step along the session's path (instead of to `goal`):
+    /// where the box is on it, as the front tracks it.
+    #[prost(message, optional, tag = "32")]
+    pub path_status: Option<PathProgress>,
+    /// A new path for the session, the checked [`freepush_config::BoxPath`]
+    /// ([`freepush_config::to_wire`]), sent with the first step after it
+    /// changes (empty: no change).
+    #[prost(bytes = "vec", tag = "31")]
+    pub path: Vec<u8>,
+}
+
+/// A [`PathStatus`] on the wire: the session's progress on its path,
+/// which the front tracks (the one tracker of a session) and the
+/// controller plans from.
+#[derive(Clone, PartialEq, prost::Message)]
+pub struct PathProgress {
+    #[prost(double, tag = "1")]
+    pub progress: f64,
+    #[prost(double, tag = "2")]
+    pub remaining: f64,
+    #[prost(double, tag = "3")]
+    pub lateral_error: f64,
+    #[prost(double, tag = "4")]
+    pub end_distance: f64,
+}
+
+impl From<PathStatus> for PathProgress {
+    fn from(s: PathStatus) -> Self {
+        Self {
+            progress: s.progress,
+            remaining: s.remaining,
+            lateral_error: s.lateral_error,
+            end_distance: s.end_distance,
+        }
+    }
+}
+
+impl From<&PathProgress> for PathStatus {
+    fn from(p: &PathProgress) -> Self {
+        Self {
+            progress: p.progress,
+            remaining: p.remaining,
+            lateral_error: p.lateral_error,
+            end_distance: p.end_distance,
+        }
+    }
 }
 
 /// `CLOCK_MONOTONIC` in nanoseconds: one clock for the front and the workers
@@ -130,8 +169,13 @@ pub struct Close {
 
 #[derive(Clone, PartialEq, prost::Message)]
 pub struct PlanCall {
-    #[prost(message, optional, tag = "1")]
-    pub config: Option<pb::Config>,
+    /// The checked [`crate::Config`] ([`freepush_config::to_wire`]).
+    #[prost(bytes = "vec", tag = "1")]
+    pub config: Vec<u8>,
+    /// The solve's budget, ms: the configuration's `mpc.deadline_ms`, or
+    /// less when the pool cuts it to a slice of a shared worker.
+    #[prost(double, tag = "4")]
+    pub budget_ms: f64,
     #[prost(double, repeated, tag = "2")]
     pub state: Vec<f64>,
     #[prost(double, repeated, tag = "3")]
@@ -269,10 +313,9 @@ pub fn thread_cpu_ns() -> u64 {
 #[derive(Clone, Copy, PartialEq, Eq, Debug, prost::Enumeration)]
 #[repr(i32)]
 pub enum FailureKind {
-    /// A bug or a caught panic.
+    /// A bug, a caught panic, or a request that does not read. (What
+    /// users send the front has checked: a worker refuses nothing of it.)
     Internal = 0,
-    /// The request was refused (bad configuration, unknown session).
-    InvalidArgument = 1,
     /// The session is unknown to this worker.
     UnknownSession = 2,
 }
@@ -283,9 +326,6 @@ pub struct Failure {
     pub kind: i32,
     #[prost(string, tag = "2")]
     pub message: String,
-    /// For `InvalidArgument`: the field, relative to the `Config` message.
-    #[prost(string, tag = "3")]
-    pub field: String,
 }
 
 /// `len (u32 LE) ‖ message` in one buffer.
@@ -357,16 +397,13 @@ mod tests {
                 deadline_monotonic_ns: 123_456_789,
                 in_flight: vec![0.2, -0.1],
                 contiguous: true,
-                follow_path: true,
-                path: Some(pb::Path {
-                    points: vec![pb::Waypoint {
-                        x: 1.0,
-                        y: 2.0,
-                        theta: Some(0.5),
-                    }],
-                    speed: Some(0.2),
-                    finish: 2,
+                path_status: Some(PathProgress {
+                    progress: 0.5,
+                    remaining: 1.25,
+                    lateral_error: 0.01,
+                    end_distance: 1.2,
                 }),
+                path: vec![1, 2, 3],
             })),
         };
         let bytes = frame(&req);

@@ -54,6 +54,7 @@ use super::pool::{lock, Pin};
 use super::protocol::{self as wire, request, response};
 use super::stats::StepRecord;
 use super::Shared as Ctx;
+use crate::controller::Controller;
 
 static NEXT_SESSION: AtomicU64 = AtomicU64::new(1);
 
@@ -233,8 +234,11 @@ pub async fn run(
     };
 
     let id = NEXT_SESSION.fetch_add(1, Ordering::Relaxed);
-    let config = convert::config_to_proto(&setup.config);
-    let mut pin = match ctx.pool.open_session(id, config, &setup.settings).await {
+    let mut pin = match ctx
+        .pool
+        .open_session(id, &setup.config, &setup.settings)
+        .await
+    {
         Ok(p) => p,
         Err(e @ super::pool::WorkerError::AtCapacity(_)) => {
             ctx.stats.session_refused_at_capacity();
@@ -568,16 +572,16 @@ async fn answer(
     let goal = target.goal;
     let mut goal_distance = (object[0] - goal[0]).hypot(object[1] - goal[1]);
     let separation = p.estimate.separation;
-    let contact_lost = setup
-        .config
-        .model()
-        .contact_lost(&p.estimate, setup.settings.contact_tolerance);
+    let model = setup.config.model();
+    let contact_lost = model.contact_lost(&p.estimate, setup.settings.contact_tolerance);
     let mut goal_reached = goal_distance <= setup.settings.goal_tolerance;
     // A path that holds its end keeps solving after arriving.
     let mut hold = false;
     let mut path_status = None;
     if let Some(path) = &target.path {
-        let status = tracker.observe(path, [object[0], object[1]]);
+        // The session's one record of progress: judged here, planned
+        // from by the worker (sent with the step).
+        let status = tracker.observe(path, Controller::path_box(&model, &p.estimate.state));
         goal_distance = status.end_distance;
         goal_reached = status.at_end(setup.settings.goal_tolerance);
         hold = path.finish() == PathFinish::Hold;
@@ -619,12 +623,12 @@ async fn answer(
         deadline_monotonic_ns,
         in_flight: in_flight.iter().flatten().copied().collect(),
         contiguous: worker_seq.is_some_and(|s| s.checked_add(1) == Some(p.seq)),
-        follow_path: target.path.is_some(),
+        path_status: path_status.map(wire::PathProgress::from),
         path: target
             .path
-            .as_ref()
+            .as_deref()
             .filter(|_| send_path)
-            .map(|p| convert::path_to_proto(p)),
+            .map_or_else(Vec::new, freepush_config::to_wire),
     }));
     // The reply leaves by the budget whatever the worker does: past it
     // the fallback answers, and the worker's late result (its request goes

@@ -19,11 +19,10 @@ use prost::Message;
 
 use super::protocol::{self as wire, request, response, FailureKind};
 use crate::cli::CliError;
-use crate::controller::{
-    Command, CommandSource, Controller, ControllerError, MissRule, StepOutput,
-};
+use crate::controller::{Command, CommandSource, Controller, StepOutput};
 use crate::template::Templates;
 use crate::Config;
+use freepush_config::{BoxPath, PathStatus, SessionSettings};
 
 use super::convert;
 
@@ -62,22 +61,14 @@ fn failure(kind: FailureKind, message: impl Into<String>) -> wire::Failure {
     wire::Failure {
         kind: kind as i32,
         message: message.into(),
-        field: String::new(),
     }
 }
 
-/// The configuration of a request, checked again (the front did already).
-fn parse_config(c: &Option<freepush_proto::v1::Config>) -> Result<Config, wire::Failure> {
-    let c = c
-        .as_ref()
-        .ok_or_else(|| failure(FailureKind::Internal, "request without a configuration"))?;
-    convert::config_from_proto(Some(c), &convert::ProtoDefaults::default()).map_err(|e| {
-        wire::Failure {
-            kind: FailureKind::InvalidArgument as i32,
-            message: e.to_string(),
-            field: e.field.clone(),
-        }
-    })
+/// A checked domain value the front sent ([`freepush_config::to_wire`]);
+/// bytes that do not read are a protocol error, not a user's.
+fn decode<T: serde::de::DeserializeOwned>(what: &str, bytes: &[u8]) -> Result<T, wire::Failure> {
+    freepush_config::from_wire(bytes)
+        .map_err(|e| failure(FailureKind::Internal, format!("undecodable {what}: {e}")))
 }
 
 fn vector<const N: usize>(what: &str, v: &[f64]) -> Result<[f64; N], wire::Failure> {
@@ -196,7 +187,8 @@ impl Worker {
     }
 
     fn open(&mut self, o: wire::Open) -> Result<response::Body, wire::Failure> {
-        let config = parse_config(&o.config)?;
+        let config: Config = decode("configuration", &o.config)?;
+        let settings: SessionSettings = decode("session settings", &o.settings)?;
         let key = solution_config(&config);
         let mut controller = Controller::new(config).map_err(|e| {
             failure(
@@ -204,30 +196,7 @@ impl Worker {
                 format!("creating the controller: {e}"),
             )
         })?;
-        if let Some(t) = o.goal_tolerance {
-            controller
-                .set_goal_tolerance(t)
-                .map_err(|e| wire::Failure {
-                    kind: FailureKind::InvalidArgument as i32,
-                    message: e.to_string(),
-                    field: "goal_tolerance".into(),
-                })?;
-        }
-        let invalid = |e: freepush_config::ParamError| wire::Failure {
-            kind: FailureKind::InvalidArgument as i32,
-            message: e.to_string(),
-            field: e.field.clone(),
-        };
-        let rule = MissRule {
-            on_miss: freepush_config::convert::on_miss(o.on_miss).map_err(invalid)?,
-            max_reroute_travel: o
-                .max_reroute_travel
-                .unwrap_or(MissRule::default().max_reroute_travel),
-        };
-        controller.set_miss_rule(rule).map_err(|e| match e {
-            ControllerError::Config(e) => invalid(e),
-            e => failure(FailureKind::Internal, e.to_string()),
-        })?;
+        controller.set_session(&settings);
         if let Some(i) = self.templates.iter().position(|(c, _)| *c == key) {
             controller.share_templates(self.templates.remove(i).1);
         } else if self.templates.len() == TEMPLATE_CONFIGS {
@@ -249,16 +218,11 @@ impl Worker {
                 format!("session {} is not open on this worker", s.session),
             )
         })?;
-        if let Some(p) = &s.path {
-            let path =
-                convert::path_from_proto(p, controller.config()).map_err(|e| wire::Failure {
-                    kind: FailureKind::InvalidArgument as i32,
-                    message: format!("path.{e}"),
-                    field: format!("path.{}", e.field),
-                })?;
-            controller.set_path(Some(std::sync::Arc::new(path)));
+        if !s.path.is_empty() {
+            let path: BoxPath = decode("path", &s.path)?;
+            controller.set_path(Some(Arc::new(path)));
         }
-        if s.follow_path && controller.path().is_none() {
+        if s.path_status.is_some() && controller.path().is_none() {
             return Err(failure(
                 FailureKind::Internal,
                 "a path step for a session without a path",
@@ -302,10 +266,10 @@ impl Worker {
             let out = controller.skip(&state);
             return Ok(self.stepped(s.session, &out, s.include_plan));
         }
-        let follow = s.follow_path;
+        let path_status = s.path_status.as_ref().map(PathStatus::from);
         let stepped = catch_unwind(AssertUnwindSafe(|| {
-            if follow {
-                controller.step_path(&state)
+            if let Some(status) = path_status {
+                controller.step_path(&state, status)
             } else {
                 controller.step(&state, goal)
             }
@@ -331,7 +295,8 @@ impl Worker {
 const MIN_STEP_BUDGET_MS: f64 = 2.0;
 
 fn plan(p: wire::PlanCall) -> Result<response::Body, wire::Failure> {
-    let config = parse_config(&p.config)?;
+    let mut config: Config = decode("configuration", &p.config)?;
+    config.mpc.deadline_ms = p.budget_ms;
     let state = vector::<9>("state", &p.state)?;
     let goal = vector::<3>("goal", &p.goal)?;
     let mut controller = Controller::new(config).map_err(|e| {
@@ -525,6 +490,15 @@ pub fn worker_main() -> Result<(), CliError> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::controller::MissRule;
+
+    fn open_msg(session: u64, config: &Config, settings: &SessionSettings) -> wire::Open {
+        wire::Open {
+            session,
+            config: freepush_config::to_wire(config),
+            settings: freepush_config::to_wire(settings),
+        }
+    }
 
     fn worker(delay_periods: usize) -> Worker {
         let mut w = Worker::default();
@@ -532,13 +506,8 @@ mod tests {
         config.mpc.delay_periods = delay_periods;
         // No deadline cuts a solve: the same problem gives the same plan.
         config.mpc.deadline_ms = 10_000.0;
-        w.open(wire::Open {
-            session: 1,
-            config: Some(config.to_proto()),
-            goal_tolerance: None,
-            ..Default::default()
-        })
-        .unwrap();
+        w.open(open_msg(1, &config, &SessionSettings::default()))
+            .unwrap();
         w
     }
 
@@ -585,50 +554,26 @@ mod tests {
         let mut other = Config::default();
         other.mpc.horizon = 30;
         for (session, config) in [(1, config), (2, other)] {
-            w.open(wire::Open {
-                session,
-                config: Some(config.to_proto()),
-                goal_tolerance: None,
-                ..Default::default()
-            })
-            .unwrap();
+            w.open(open_msg(session, &config, &SessionSettings::default()))
+                .unwrap();
         }
         assert!(Arc::ptr_eq(&w.sessions[&1].templates_handle(), &seeded));
         assert!(!Arc::ptr_eq(&w.sessions[&2].templates_handle(), &seeded));
     }
 
     #[test]
-    fn a_session_opens_with_its_goal_tolerance() {
+    fn a_session_opens_with_its_settings_as_the_front_checked_them() {
         let mut w = Worker::default();
-        let open = |session, goal_tolerance| wire::Open {
-            session,
-            config: Some(Config::default().to_proto()),
-            goal_tolerance,
-            ..Default::default()
+        let settings = SessionSettings {
+            goal_tolerance: 0.03,
+            on_miss: freepush_config::OnMiss::Stop,
+            max_reroute_travel: 2.0,
+            ..SessionSettings::default()
         };
-        w.open(open(1, Some(0.03))).unwrap();
-        w.open(open(2, None)).unwrap();
+        w.open(open_msg(1, &Config::default(), &settings)).unwrap();
+        w.open(open_msg(2, &Config::default(), &SessionSettings::default()))
+            .unwrap();
         assert_eq!(w.sessions[&1].goal_tolerance(), 0.03);
-        let default = freepush_config::SessionSettings::default().goal_tolerance;
-        assert_eq!(w.sessions[&2].goal_tolerance(), default);
-        let e = w.open(open(3, Some(0.0))).unwrap_err();
-        assert_eq!(e.field, "goal_tolerance");
-        assert_eq!(e.kind, FailureKind::InvalidArgument as i32);
-        assert!(!w.sessions.contains_key(&3));
-    }
-
-    #[test]
-    fn a_session_opens_with_its_miss_rule() {
-        let mut w = Worker::default();
-        let open = |session, on_miss, max_reroute_travel| wire::Open {
-            session,
-            config: Some(Config::default().to_proto()),
-            on_miss,
-            max_reroute_travel,
-            ..Default::default()
-        };
-        w.open(open(1, pb::OnMiss::Stop as i32, Some(2.0))).unwrap();
-        w.open(open(2, 0, None)).unwrap();
         assert_eq!(
             w.sessions[&1].miss_rule(),
             MissRule {
@@ -636,14 +581,15 @@ mod tests {
                 max_reroute_travel: 2.0
             }
         );
+        let default = SessionSettings::default();
+        assert_eq!(w.sessions[&2].goal_tolerance(), default.goal_tolerance);
         assert_eq!(w.sessions[&2].miss_rule(), MissRule::default());
-        for (on_miss, travel, field) in
-            [(7, None, "on_miss"), (0, Some(-1.0), "max_reroute_travel")]
-        {
-            let e = w.open(open(3, on_miss, travel)).unwrap_err();
-            assert_eq!(e.field, field);
-            assert_eq!(e.kind, FailureKind::InvalidArgument as i32);
-        }
+        // Bytes that are not a complete configuration are a protocol error.
+        let mut bad = open_msg(3, &Config::default(), &default);
+        bad.config = br#"{"mpc": {"horizon": 3}}"#.to_vec();
+        let e = w.open(bad).unwrap_err();
+        assert_eq!(e.kind, FailureKind::Internal as i32, "{e:?}");
+        assert!(e.message.contains("configuration"), "{e:?}");
         assert!(!w.sessions.contains_key(&3));
     }
 }
