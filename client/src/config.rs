@@ -137,7 +137,9 @@ impl MpcBuilder {
         path_weight: f64,
         /// Weight of the error along the path, as a fraction of `path_weight`
         path_lag_fraction: f64,
-        /// Pose goals: box speed along a route to the goal, m/s (0: terminal cost alone)
+        /// Pose goals get a route to the goal (false: the terminal cost alone)
+        routes: bool,
+        /// Pose goals with a route: box speed along its turns and approach, m/s
         route_speed: f64,
         /// Pose goals with a route: radius of its turn towards the goal, m
         route_radius: f64,

@@ -1023,7 +1023,7 @@ mod tests {
         config.mpc.deadline_ms = 5000.0;
         // The terminal cost alone, so the plan turns as hard as the band
         // lets it (a route would set the turn).
-        config.mpc.route_speed = 0.0;
+        config.mpc.routes = false;
         // The optimum, not a plan stopped at the cold-start budget.
         config.mpc.cold_iterations = 0;
         let mut c = crate::Controller::new(config).unwrap();

@@ -142,14 +142,14 @@ fn pushes_reach_their_goals_when_the_plant_differs_from_the_model() {
     run_all(config, truth, 3);
 }
 
-/// A pose goal followed along a route (`mpc.route_speed`) arrives on the
+/// A pose goal followed along a route (`mpc.routes`) arrives on the
 /// physics plant, and sooner than under the terminal cost alone, whose plan
 /// always arrives at the end of its receding horizon (docs/decisions/routes.md).
 #[test]
 fn routes_deliver_sooner_than_the_terminal_cost_on_the_physics_plant() {
-    let time_to_goal = |route_speed: f64, name: &str| {
+    let time_to_goal = |routes: bool, name: &str| {
         let mut config = config();
-        config.mpc.route_speed = route_speed;
+        config.mpc.routes = routes;
         let model = config.model();
         let scenario = Scenario::reference(&model)
             .into_iter()
@@ -158,18 +158,15 @@ fn routes_deliver_sooner_than_the_terminal_cost_on_the_physics_plant() {
         let mut controller = Controller::new(config.clone()).expect("controller");
         let out = run_on_physics(&mut controller, &config, &scenario);
         eprintln!(
-            "{name:16} route_speed={route_speed} reached={} error={:.3} m t={:.1} s",
+            "{name:16} routes={routes} reached={} error={:.3} m t={:.1} s",
             out.reached, out.final_error, out.sim_time
         );
-        assert!(
-            out.reached,
-            "{name} with route_speed {route_speed}: not reached"
-        );
+        assert!(out.reached, "{name} with routes {routes}: not reached");
         out.sim_time
     };
     for name in ["straight_1.5m", "left45_2.0m"] {
-        let terminal = time_to_goal(0.0, name);
-        let route = time_to_goal(0.2, name);
+        let terminal = time_to_goal(false, name);
+        let route = time_to_goal(true, name);
         assert!(
             route < 0.8 * terminal,
             "{name}: {route} s along a route against {terminal} s"

@@ -144,7 +144,7 @@ fn a_goal_off_the_pushing_axis_gets_the_robot_moving() {
     // find a plan that moves the object.
     let mut c = Config::default();
     c.mpc.deadline_ms = 5000.0;
-    c.mpc.route_speed = 0.0;
+    c.mpc.routes = false;
     let mut ctl = Controller::new(c).unwrap();
     let model = ctl.config().model();
     let p = model.object_pose(&START);
@@ -161,7 +161,7 @@ fn skipped_steps_replay_the_plan_and_keep_the_warm_start_aligned() {
     // The terminal-cost problem, whose iteration counts below were measured
     // (a route's references move with the box as well).
     let mut c = config();
-    c.mpc.route_speed = 0.0;
+    c.mpc.routes = false;
     let mut ctl = Controller::new(c).unwrap();
     let first = ctl.step(&START, GOAL).unwrap();
     // Two steps are answered without solving (their budget was used up in

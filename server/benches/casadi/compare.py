@@ -8,7 +8,7 @@ through ffi/) is compared with CasADi's ``nlpsol('ipopt')`` on the *same*
 optimal control problem, solved from the *same* sequence of initial states:
 
 * The OCP is the pose-goal problem of server/src/ocp.rs in the default free
-  mode with the terminal cost only (``mpc.route_speed = 0``): multiple
+  mode with the terminal cost only (``mpc.routes = false``): multiple
   shooting with RK4, decision vector ``[u0, x1, u1, x2, ..., u(N-1), xN]``,
   the measured ``x0`` and the goal as parameters, the GCM contact dynamics of
   server/model/src/dynamics.rs (tanh floor friction), the same cost,
@@ -100,7 +100,7 @@ INF = math.inf
 # deadline cut), so that both solvers stop at the same tolerance.
 BENCH_CONFIG = {
     "mpc": {
-        "route_speed": 0,
+        "routes": False,
         "warm_iterations": 0,
         "cold_iterations": 0,
         "deadline_ms": 10000,
@@ -316,8 +316,8 @@ class CasadiOcp:
             raise SystemExit("mpc.min_push_force is not built here")
         if mpc["hessian"] != "exact":
             raise SystemExit("only mpc.hessian = exact is built here")
-        if mpc["route_speed"] != 0:
-            raise SystemExit("routes make a tracking problem: run with mpc.route_speed = 0")
+        if mpc["routes"]:
+            raise SystemExit("routes make a tracking problem: run with mpc.routes = false")
         self.cfg = cfg
         self.model = PushModel(cfg)
         self.n = n = mpc["horizon"]

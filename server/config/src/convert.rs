@@ -193,7 +193,22 @@ pub fn config_from_proto(
             "mpc.path_lag_fraction",
             m.path_lag_fraction,
         )?;
-        set(&mut mpc.route_speed, "mpc.route_speed", m.route_speed)?;
+        // `route_speed` 0 turned routes off before `routes` had a name of
+        // its own, and still does (the speed stays its default).
+        if m.route_speed == Some(0.0) {
+            if m.routes == Some(true) {
+                return Err(ParamError::new(
+                    "mpc.route_speed",
+                    "must be > 0 with mpc.routes true (0 turns routes off), got 0",
+                ));
+            }
+            mpc.routes = false;
+        } else {
+            set(&mut mpc.route_speed, "mpc.route_speed", m.route_speed)?;
+        }
+        if let Some(routes) = m.routes {
+            mpc.routes = routes;
+        }
         set(&mut mpc.route_radius, "mpc.route_radius", m.route_radius)?;
         set(&mut mpc.route_weight, "mpc.route_weight", m.route_weight)?;
         set(
@@ -363,6 +378,7 @@ pub fn config_to_proto(c: &Config) -> pb::Config {
             tol: Some(m.tol),
             path_weight: Some(m.path_weight),
             path_lag_fraction: Some(m.path_lag_fraction),
+            routes: Some(m.routes),
             route_speed: Some(m.route_speed),
             route_radius: Some(m.route_radius),
             route_weight: Some(m.route_weight),
@@ -868,6 +884,60 @@ mod tests {
     }
 
     #[test]
+    fn route_speed_zero_still_turns_routes_off() {
+        let read = |m: pb::MpcSettings| {
+            config_from_proto(
+                Some(&pb::Config {
+                    mpc: Some(m),
+                    ..Default::default()
+                }),
+                &ProtoDefaults::default(),
+            )
+        };
+        let default = MpcSettings::default();
+        assert!(default.routes);
+        let old = read(pb::MpcSettings {
+            route_speed: Some(0.0),
+            ..Default::default()
+        })
+        .unwrap();
+        assert!(!old.mpc.routes);
+        assert_eq!(old.mpc.route_speed, default.route_speed);
+        // Its complete message says so by name, and reads back as itself.
+        let back = config_to_proto(&old);
+        assert_eq!(back.mpc.as_ref().unwrap().routes, Some(false));
+        assert_eq!(read(back.mpc.unwrap()).unwrap(), old);
+        let off = read(pb::MpcSettings {
+            routes: Some(false),
+            ..Default::default()
+        })
+        .unwrap();
+        assert_eq!(off, old);
+        let e = read(pb::MpcSettings {
+            routes: Some(true),
+            route_speed: Some(0.0),
+            ..Default::default()
+        })
+        .unwrap_err();
+        assert_eq!(e.field, "mpc.route_speed");
+        for bad in [-0.1, 0.35] {
+            let e = read(pb::MpcSettings {
+                route_speed: Some(bad),
+                ..Default::default()
+            })
+            .unwrap_err();
+            assert_eq!(e.field, "mpc.route_speed", "{bad}");
+        }
+        // Without routes the route's speed is not held to robot.v_max.
+        let slow = read(pb::MpcSettings {
+            routes: Some(false),
+            route_speed: Some(0.35),
+            ..Default::default()
+        });
+        assert!(slow.is_ok(), "{slow:?}");
+    }
+
+    #[test]
     fn empty_session_config_needs_only_a_goal() {
         let s =
             SessionSetup::from_proto(&session(pb::Config::default()), &ProtoDefaults::default())
@@ -963,6 +1033,7 @@ mod tests {
                 tol: Some(1e-5),
                 path_weight: Some(2.5),
                 path_lag_fraction: Some(0.25),
+                routes: Some(false),
                 route_speed: Some(0.3),
                 route_radius: Some(0.8),
                 route_weight: Some(0.7),
@@ -1048,8 +1119,8 @@ mod tests {
         assert_eq!(m.path_weight, 2.5);
         assert_eq!(m.path_lag_fraction, 0.25);
         assert_eq!(
-            (m.route_speed, m.route_radius, m.route_weight),
-            (0.3, 0.8, 0.7)
+            (m.routes, m.route_speed, m.route_radius, m.route_weight),
+            (false, 0.3, 0.8, 0.7)
         );
         assert_eq!((m.route_finish_length, m.route_finish_factor), (0.5, 2.0));
         assert_eq!(

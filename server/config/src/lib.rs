@@ -63,7 +63,7 @@ impl Config {
                 ),
             ));
         }
-        if self.mpc.route_speed > self.robot.v_max {
+        if self.mpc.routes && self.mpc.route_speed > self.robot.v_max {
             return Err(ParamError::new(
                 "mpc.route_speed",
                 format!(
@@ -94,10 +94,13 @@ impl Config {
 
     /// The stage weight on the object's squared distance to the goal of a
     /// pose goal planned with the terminal cost: `mpc.route_terminal_weight`
-    /// when pose goals have routes (`mpc.route_speed` > 0, so such plans
-    /// finish what a route did not), else `mpc.stage_position_weight`.
+    /// when pose goals have routes (`mpc.routes`: such plans finish what a
+    /// route did not), else `mpc.stage_position_weight` (the paper's
+    /// formulation, all of a pose goal's plans). Two settings, because the
+    /// two kinds of plan want different weights (0.003 and 0), chosen by
+    /// whether routes are on, not a setting of its own.
     pub fn terminal_stage_weight(&self) -> f64 {
-        if self.mpc.route_speed > 0.0 {
+        if self.mpc.routes {
             self.mpc.route_terminal_weight
         } else {
             self.mpc.stage_position_weight
@@ -321,7 +324,7 @@ mod tests {
         .unwrap();
         assert_eq!(c.terminal_stage_weight(), 0.02);
         let c = Config::from_json(
-            r#"{"mpc": {"stage_position_weight": 0.5, "route_terminal_weight": 0.02, "route_speed": 0}}"#,
+            r#"{"mpc": {"stage_position_weight": 0.5, "route_terminal_weight": 0.02, "routes": false}}"#,
         )
         .unwrap();
         assert_eq!(c.terminal_stage_weight(), 0.5);

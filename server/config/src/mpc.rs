@@ -71,7 +71,7 @@ pub struct MpcSettings {
     /// Control weight diag(R) on `[a, ξ]`. Default `[1e-3, 1e-3]`. Each in
     /// [0, 10⁶].
     pub r: [f64; 2],
-    /// Pose goals without routes (`route_speed` 0): weight of the object's
+    /// Pose goals without routes (`routes` false): weight of the object's
     /// squared distance to the goal at every interval (a stage cost; with
     /// routes, `route_terminal_weight` takes its place). Default 0, the
     /// paper's terminal cost alone, chosen on the physics plant
@@ -166,18 +166,24 @@ pub struct MpcSettings {
     /// of the S-curve by 0.11 m on the physics plant, 0.1 stalled it).
     /// Default 0.3. Range [0, 1].
     pub path_lag_fraction: f64,
-    /// Pose goals: box speed along a route to the goal, m/s; 0 plans with
-    /// the terminal cost alone (the paper's formulation). With a route, a
-    /// new goal gets a path drawn from the box along the robot's heading
+    /// Pose goals get a route: a new goal gets a path drawn from the box
+    /// along the robot's heading
     /// (an arc of `route_radius` towards the goal, then straight to it),
     /// tracked as a path goal is, with `route_weight` for `path_weight`.
     /// A goal inside the turning circle is reached by going straight on
     /// first if it is beside or behind the box, and by a tighter turn if it
     /// is ahead; a box that comes to the end of its route beside the goal,
-    /// or swings wide of a tighter turn, is finished by the terminal cost.
-    /// Default 0.2, chosen on the physics plant (docs/decisions/routes.md:
-    /// median time ratio 2.5 against 5.2, every
-    /// goal reached). Range [0, robot.v_max].
+    /// or swings wide of a tighter turn, is finished by the terminal cost,
+    /// whose stage weight is then `route_terminal_weight`. False plans with
+    /// the terminal cost alone (the paper's formulation), with
+    /// `stage_position_weight`. Default true, chosen on the physics plant
+    /// (docs/decisions/routes.md: median time ratio 2.5 against 5.2, every
+    /// goal reached). (It was `route_speed` 0 before it had a name of its
+    /// own, which still reads as `routes` false: [`crate::convert`].)
+    pub routes: bool,
+    /// Pose goals with a route: box speed along the route's turns and its
+    /// approach, m/s (`route_cruise_speed` on its straight parts). Default
+    /// 0.2 (docs/decisions/routes.md). Range (0, robot.v_max].
     pub route_speed: f64,
     /// Pose goals with a route: radius of the route's turn towards the
     /// goal, m. Range [0.05, 100].
@@ -280,6 +286,7 @@ impl Default for MpcSettings {
             tol: 1e-4,
             path_weight: 5.0,
             path_lag_fraction: 0.3,
+            routes: true,
             route_speed: 0.2,
             route_radius: 0.6,
             route_weight: 0.3,
@@ -366,6 +373,7 @@ impl MpcSettings {
         check_range("mpc.tol", self.tol, 1e-15, 1.0)?;
         check_range("mpc.path_weight", self.path_weight, 0.0, 1e6)?;
         check_range("mpc.path_lag_fraction", self.path_lag_fraction, 0.0, 1.0)?;
+        check_positive("mpc.route_speed", self.route_speed)?;
         check_range("mpc.route_speed", self.route_speed, 0.0, 5.0)?;
         check_range("mpc.route_radius", self.route_radius, 0.05, 100.0)?;
         check_range("mpc.route_weight", self.route_weight, 0.0, 1e6)?;

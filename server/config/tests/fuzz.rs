@@ -165,7 +165,14 @@ fn mpc() -> impl Strategy<Value = pb::MpcSettings> {
             enum_number(),
             field(),
         ),
-        (field(), field(), field(), enum_number(), field()),
+        (
+            field(),
+            field(),
+            field(),
+            enum_number(),
+            field(),
+            proptest::option::of(any::<bool>()),
+        ),
         (
             field(),
             field(),
@@ -196,7 +203,7 @@ fn mpc() -> impl Strategy<Value = pb::MpcSettings> {
                     path_lag_fraction,
                 ),
                 (phi_max_deg, d_margin, min_push_force, deadline_ms, max_iter, hessian, tol),
-                (route_speed, route_radius, route_weight, mode, stable_contact_mu),
+                (route_speed, route_radius, route_weight, mode, stable_contact_mu, routes),
                 (
                     route_finish_length,
                     route_finish_factor,
@@ -234,6 +241,7 @@ fn mpc() -> impl Strategy<Value = pb::MpcSettings> {
                 tol,
                 path_weight,
                 path_lag_fraction,
+                routes,
                 route_speed,
                 route_radius,
                 route_weight,

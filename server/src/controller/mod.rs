@@ -206,7 +206,7 @@ impl Controller {
     /// a miss.
     fn pose_target(&mut self, state: &State, goal: [f64; 3]) -> PoseStep {
         let object = self.solve.problem().model().object_pose(state);
-        if self.config.mpc.route_speed > 0.0 {
+        if self.config.mpc.routes {
             if self.goals.route_goal_moved(goal, &self.tuning) {
                 self.forget_solution();
             }

@@ -24,7 +24,7 @@ The JSON configuration schema is the proto's own field names:
 "stage_position_weight", "contact_angle_weight", "phi_max_deg", "d_margin",
 "min_push_force", "deadline_ms", "max_iter", "warm_iterations", "cold_iterations",
 "truncate_violation", "hessian", "linear_solver", "tol", "path_weight",
-"path_lag_fraction", "route_speed", "route_radius", "route_weight",
+"path_lag_fraction", "routes", "route_speed", "route_radius", "route_weight",
 "route_finish_length", "route_finish_factor", "route_cruise_speed",
 "route_approach_length", "route_terminal_weight", "mode", "stable_contact_mu",
 "delay_periods", "estimate_delay"},
