@@ -547,7 +547,7 @@ pub fn path_from_proto(p: &pb::Path, config: &Config) -> Result<BoxPath, ParamEr
     Ok(path)
 }
 
-/// The canonical message of a checked path (how it reaches the workers).
+/// The canonical message of a checked path (what a client sends for it).
 pub fn path_to_proto(p: &BoxPath) -> pb::Path {
     let n = p.points().len();
     pb::Path {
@@ -583,14 +583,6 @@ pub fn on_miss(value: i32) -> Result<OnMiss, ParamError> {
         Ok(pb::OnMiss::Reroute) => Ok(OnMiss::Reroute),
         Ok(pb::OnMiss::Stop) => Ok(OnMiss::Stop),
         Err(_) => Err(unknown_enum("on_miss", value)),
-    }
-}
-
-/// The message value of `on_miss`.
-pub fn on_miss_to_proto(on_miss: OnMiss) -> pb::OnMiss {
-    match on_miss {
-        OnMiss::Reroute => pb::OnMiss::Reroute,
-        OnMiss::Stop => pb::OnMiss::Stop,
     }
 }
 
