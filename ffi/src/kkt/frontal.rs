@@ -102,10 +102,12 @@ pub struct Workspace {
     candidates: Vec<u32>,
     /// Largest original entry of each row.
     row_max: Vec<f64>,
-    /// Slots of the non-zero rows of the current pivot column(s), and their values.
+    /// Slots of the non-zero rows of the current pivot column(s), and their values: the
+    /// first `nrows` entries of each (the buffers are `cap` long, written without a push).
     rows: Vec<u32>,
     vals: Vec<f64>,
     vals2: Vec<f64>,
+    nrows: usize,
     /// The factor, in the layout of the module docs.
     pub ints: Vec<i32>,
     pub reals: Vec<f64>,
@@ -132,6 +134,30 @@ enum Pivoted {
     Two(usize, u32),
 }
 
+/// Panics unless every slot in `rows` indexes a row and column of the `cap`-wide `front`,
+/// which makes [`sub_symmetric`] on any two of them sound. (They do by construction: `scan`
+/// writes slots below `used <= cap`; the check costs one pass over a pivot's column, its
+/// update a pass per pair.)
+#[inline(always)]
+fn check_slots(front: &[f64], cap: usize, rows: &[u32]) {
+    assert!(front.len() >= cap * cap && rows.iter().all(|&i| (i as usize) < cap));
+}
+
+/// Subtracts `u` from the front's entries (i, j) and (j, i), without bounds checks: the
+/// update of a pivot's pairs is the factorisation's inner loop.
+///
+/// # Safety
+/// `i < cap`, `j < cap` and `front.len() >= cap * cap` ([`check_slots`]).
+#[inline(always)]
+unsafe fn sub_symmetric(front: &mut [f64], cap: usize, i: usize, j: usize, u: f64) {
+    debug_assert!(i < cap && j < cap && front.len() >= cap * cap);
+    // SAFETY: i + j·cap and j + i·cap are below cap² <= front.len() (the caller's contract).
+    unsafe {
+        *front.get_unchecked_mut(i + j * cap) -= u;
+        *front.get_unchecked_mut(j + i * cap) -= u;
+    }
+}
+
 impl Workspace {
     pub const fn new() -> Workspace {
         Workspace {
@@ -149,6 +175,7 @@ impl Workspace {
             rows: Vec::new(),
             vals: Vec::new(),
             vals2: Vec::new(),
+            nrows: 0,
             ints: Vec::new(),
             reals: Vec::new(),
             table: Vec::new(),
@@ -179,6 +206,7 @@ impl Workspace {
         self.slot_candidate.resize(self.cap, false);
         self.slot_changed.clear();
         self.slot_changed.resize(self.cap, true);
+        self.resize_column_buffers();
         self.loc.clear();
         self.loc.resize(n, NONE);
         self.live = 0;
@@ -205,6 +233,16 @@ impl Workspace {
         self.slot_var.resize(cap, NONE);
         self.slot_candidate.resize(cap, false);
         self.slot_changed.resize(cap, true);
+        self.resize_column_buffers();
+    }
+
+    /// The pivot-column buffers hold a whole front column.
+    fn resize_column_buffers(&mut self) {
+        for b in [&mut self.vals, &mut self.vals2] {
+            b.resize(self.cap, 0.0);
+        }
+        self.rows.resize(self.cap, 0);
+        self.nrows = 0;
     }
 
     /// Puts variable `v` into a free slot (whose row and column are zero).
@@ -250,29 +288,32 @@ impl Workspace {
     fn scan(&mut self, p: usize) -> Scan {
         let (cap, used) = (self.cap, self.used);
         let col = &self.front[p * cap..p * cap + used];
-        self.rows.clear();
-        self.vals.clear();
+        let candidate = &self.slot_candidate[..used];
+        let (rows, vals) = (&mut self.rows[..used], &mut self.vals[..used]);
         let mut sc = Scan {
             all: 0.0,
             all_at: p,
             summed: 0.0,
             summed_at: None,
         };
+        let mut n = 0;
         for (i, &x) in col.iter().enumerate() {
             if x != 0.0 && i != p {
-                self.rows.push(i as u32);
-                self.vals.push(x);
+                rows[n] = i as u32;
+                vals[n] = x;
+                n += 1;
                 let a = x.abs();
                 if a > sc.all {
                     sc.all = a;
                     sc.all_at = i;
                 }
-                if a > sc.summed && self.slot_candidate[i] {
+                if a > sc.summed && candidate[i] {
                     sc.summed = a;
                     sc.summed_at = Some(i);
                 }
             }
         }
+        self.nrows = n;
         sc
     }
 
@@ -281,20 +322,25 @@ impl Workspace {
     #[inline(always)]
     fn scan2(&mut self, p: usize, q: usize) -> (f64, f64) {
         let (cap, used) = (self.cap, self.used);
-        self.rows.clear();
-        self.vals.clear();
-        self.vals2.clear();
+        let (rows, vals, vals2) = (
+            &mut self.rows[..used],
+            &mut self.vals[..used],
+            &mut self.vals2[..used],
+        );
         let (mut mp, mut mq) = (0.0f64, 0.0f64);
+        let mut n = 0;
         for i in 0..used {
             let (x, y) = (self.front[i + p * cap], self.front[i + q * cap]);
             if (x != 0.0 || y != 0.0) && i != p && i != q {
-                self.rows.push(i as u32);
-                self.vals.push(x);
-                self.vals2.push(y);
+                rows[n] = i as u32;
+                vals[n] = x;
+                vals2[n] = y;
+                n += 1;
                 mp = mp.max(x.abs());
                 mq = mq.max(y.abs());
             }
         }
+        self.nrows = n;
         (mp, mq)
     }
 
@@ -306,13 +352,14 @@ impl Workspace {
             kind,
             v as i32,
             w.map_or(-1, |w| w as i32),
-            self.rows.len() as i32,
+            self.nrows as i32,
             self.reals.len() as i32,
         ]);
-        for &i in &self.rows {
-            debug_assert_ne!(self.slot_var[i as usize], NONE, "row slot {i} is free");
-            self.ints.push(self.slot_var[i as usize] as i32);
-        }
+        let slot_var = &self.slot_var;
+        self.ints.extend(self.rows[..self.nrows].iter().map(|&i| {
+            debug_assert_ne!(slot_var[i as usize], NONE, "row slot {i} is free");
+            slot_var[i as usize] as i32
+        }));
     }
 
     /// Eliminates the 1×1 pivot in slot `p`; `rows`/`vals` hold its column (from [`scan`]).
@@ -322,16 +369,17 @@ impl Workspace {
         let dinv = 1.0 / self.at(p, p);
         self.push_record(1, self.slot_var[p], None);
         self.reals.push(dinv);
-        self.reals.extend(self.vals.iter().map(|&x| x * dinv));
-        let (front, rows, vals) = (&mut self.front, &self.rows, &self.vals);
+        let nr = self.nrows;
+        self.reals.extend(self.vals[..nr].iter().map(|&x| x * dinv));
+        let (front, rows, vals) = (&mut self.front, &self.rows[..nr], &self.vals[..nr]);
+        check_slots(front, cap, rows);
         // Each product once, subtracted from both triangles: the front stays exactly
         // symmetric, so a column's zeros are its row's (which clearing a pivot relies on).
         for (t, (&j, &xj)) in rows.iter().zip(vals).enumerate() {
             let (j, lj) = (j as usize, xj * dinv);
             for (&i, &xi) in rows[..t].iter().zip(&vals[..t]) {
-                let u = xi * lj;
-                front[i as usize + j * cap] -= u;
-                front[j + i as usize * cap] -= u;
+                // SAFETY: `check_slots` above.
+                unsafe { sub_symmetric(front, cap, i as usize, j, xi * lj) };
             }
             front[j + j * cap] -= xj * lj;
         }
@@ -355,20 +403,22 @@ impl Workspace {
         let (i11, i12, i22) = (c / det, -b / det, a / det);
         self.push_record(2, self.slot_var[p], Some(self.slot_var[q]));
         self.reals.extend_from_slice(&[i11, i12, i22]);
-        for (&x, &y) in self.vals.iter().zip(&self.vals2) {
+        let nr = self.nrows;
+        for (&x, &y) in self.vals[..nr].iter().zip(&self.vals2[..nr]) {
             self.reals.push(x * i11 + y * i12);
             self.reals.push(x * i12 + y * i22);
         }
-        let (front, rows) = (&mut self.front, &self.rows);
-        let (vals, vals2) = (&self.vals, &self.vals2);
+        let (front, rows) = (&mut self.front, &self.rows[..nr]);
+        let (vals, vals2) = (&self.vals[..nr], &self.vals2[..nr]);
+        check_slots(front, cap, rows);
         for (t, &j) in rows.iter().enumerate() {
             let (xj, yj) = (vals[t], vals2[t]);
             let (lp, lq) = (xj * i11 + yj * i12, xj * i12 + yj * i22);
             let j = j as usize;
             for (u, &i) in rows[..t].iter().enumerate() {
                 let d = vals[u] * lp + vals2[u] * lq;
-                front[i as usize + j * cap] -= d;
-                front[j + i as usize * cap] -= d;
+                // SAFETY: `check_slots` above.
+                unsafe { sub_symmetric(front, cap, i as usize, j, d) };
             }
             front[j + j * cap] -= xj * lp + yj * lq;
         }
