@@ -98,10 +98,11 @@
 //! primal-only starts 8.4, warm starts from the unshifted previous solution 7.2 and warm starts
 //! from the shifted one 3.9 (roughly 1 ms per iteration with MUMPS on a loaded 2-core machine).
 //!
-//! Ipopt also re-reads the problem dimensions, sparsity structure and bounds at every solve
-//! (`warm_start_same_structure` stays `no`), so bounds, including which variables are fixed
-//! (`x_l == x_u`), may change between solves. The sparsity structure is queried from the
-//! [`Problem`] once, in [`Solver::new`], and replayed from a cache.
+//! Bounds, including which variables are fixed (`x_l == x_u`), may change between solves. Ipopt
+//! rebuilds its problem structure (and its linear solver's analysis) from them at a solve whose
+//! bounds differ from the last completed solve's, and keeps it otherwise
+//! (`warm_start_same_structure`, set per solve; see `structure.rs`). The sparsity structure is
+//! queried from the [`Problem`] once, in [`Solver::new`], and replayed from a cache.
 //!
 //! `Initialize` reads an `ipopt.opt` file from the current directory if one exists, which then
 //! overrides these options; do not leave one lying around the service's working directory.
@@ -118,6 +119,7 @@
 pub mod kkt;
 mod options;
 mod solver;
+mod structure;
 
 pub use options::{
     HessianMode, LinearSolver, MuStrategy, OptionValue, Options, STRUCTURED_PIVOT_TOLERANCE,
@@ -324,6 +326,11 @@ pub struct SolveReport {
     /// multipliers (e.g. `Invalid_Number_Detected` at the starting point, internal errors). The
     /// solution then still holds the previous solve's point.
     pub solution_updated: bool,
+    /// Whether Ipopt kept the problem structure, the NLP scaling and the linear solver's
+    /// analysis of an earlier solve (`warm_start_same_structure`): only when that is exact,
+    /// i.e. the bounds are those of the solve that built them and the scaling is the identity
+    /// (see `structure.rs`).
+    pub structure_reused: bool,
 }
 
 /// Real failures. Solver outcomes (infeasible, iteration limit, deadline...) are not errors but

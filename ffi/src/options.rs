@@ -97,8 +97,8 @@ pub struct Options {
     /// Raw escape hatch, applied after (so overriding) the typed fields above. Names Ipopt
     /// rejects, or values of the wrong type or out of range, make
     /// [`Solver::new`](crate::Solver::new) fail with [`Error::InvalidOption`].
-    /// `warm_start_init_point` and `mu_init` are set per solve by the solver and are refused here
-    /// ([`Error::ReservedOption`]).
+    /// `warm_start_init_point`, `mu_init` and `warm_start_same_structure` are set per solve by
+    /// the solver and are refused here ([`Error::ReservedOption`]).
     pub extra: Vec<(String, OptionValue)>,
 }
 
@@ -129,7 +129,11 @@ impl Default for Options {
 pub const STRUCTURED_PIVOT_TOLERANCE: f64 = 1e-2;
 
 /// Options the solver sets itself before each solve, depending on the [`Start`](crate::Start).
-pub(crate) const RESERVED: [&str; 2] = ["warm_start_init_point", "mu_init"];
+pub(crate) const RESERVED: [&str; 3] = [
+    "warm_start_init_point",
+    "mu_init",
+    "warm_start_same_structure",
+];
 
 impl Options {
     /// Checks the typed fields (Ipopt itself checks [`Options::extra`] when the solver is

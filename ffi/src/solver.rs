@@ -9,6 +9,7 @@ use std::time::{Duration, Instant};
 use ipopt_sys as sys;
 
 use crate::options::OptionValue;
+use crate::structure::{self, SameStructure, ScalingPolicy};
 use crate::{Error, IterationBudget, Options, Problem, Solution, SolveReport, Start, Status};
 
 /// Serialises every use of Ipopt in the process (see the crate docs for why).
@@ -107,6 +108,10 @@ struct Callbacks<P> {
     /// for it more than once at the same point (its gradient-based scaling, then the first
     /// iterate), and that evaluation is one of the costliest of a step.
     jac_memo: JacobianMemo,
+    /// The starting point as Ipopt evaluates it for its scaling (fixed variables at their
+    /// bound) and the objective gradient there ([`Solver::scaling_is_identity`]).
+    scaling_x: Vec<f64>,
+    scaling_grad: Vec<f64>,
 }
 
 /// The last Jacobian a solve evaluated, and where; `valid` is cleared when a solve starts,
@@ -131,6 +136,20 @@ impl JacobianMemo {
         same.then_some(self.values.as_slice())
     }
 
+    /// Evaluates the problem's Jacobian at `x` into the memo; false (and no memo) when the
+    /// problem cannot.
+    fn evaluate<P: Problem>(&mut self, problem: &mut P, x: &[f64], nnz: usize) -> bool {
+        self.valid = false;
+        self.values.resize(nnz, 0.0);
+        if !problem.jacobian_values(x, true, &mut self.values) {
+            return false;
+        }
+        self.x.clear();
+        self.x.extend_from_slice(x);
+        self.valid = true;
+        true
+    }
+
     fn store(&mut self, x: &[f64], values: &[f64]) {
         self.x.clear();
         self.x.extend_from_slice(x);
@@ -147,6 +166,11 @@ pub struct Solver<P: Problem> {
     solution: Solution,
     /// `warm_start_init_point` currently set in Ipopt (`None`: not set yet).
     warm_mode_set: Option<bool>,
+    /// Whether the coming solve may keep Ipopt's structure, and what is set in Ipopt now.
+    same_structure: SameStructure,
+    same_structure_set: Option<bool>,
+    scaling_policy: ScalingPolicy,
+    key_same_structure: CString,
     mu_init_cold: f64,
     mu_init_warm: f64,
     key_warm_start: CString,
@@ -243,6 +267,8 @@ impl<P: Problem> Solver<P> {
             panic: None,
             progress: Progress::NONE,
             jac_memo: JacobianMemo::default(),
+            scaling_x: vec![0.0; n],
+            scaling_grad: vec![0.0; n],
         };
 
         let _lock = ipopt_lock();
@@ -283,6 +309,10 @@ impl<P: Problem> Solver<P> {
                 z_upper: Vec::with_capacity(n),
             },
             warm_mode_set: None,
+            same_structure: SameStructure::default(),
+            same_structure_set: None,
+            scaling_policy: ScalingPolicy::of(&options.extra),
+            key_same_structure: key("warm_start_same_structure"),
             mu_init_cold: options.mu_init,
             mu_init_warm: options.warm_start_mu_init,
             key_warm_start: key("warm_start_init_point"),
@@ -394,6 +424,67 @@ impl<P: Problem> Solver<P> {
         }
         self.warm_mode_set = Some(warm);
         Ok(())
+    }
+
+    /// Whether Ipopt's NLP scaling is the identity for the coming solve (`structure.rs`): for
+    /// the gradient-based scaling, evaluates the objective gradient and the Jacobian at the
+    /// starting point as Ipopt will, the Jacobian into the memo, where Ipopt's own evaluation
+    /// at that point finds it. Also clears the memo of the last solve.
+    fn scaling_is_identity(&mut self) -> Result<bool, Error> {
+        let cb = &mut self.cb;
+        cb.jac_memo.valid = false;
+        match self.scaling_policy {
+            ScalingPolicy::None => return Ok(true),
+            ScalingPolicy::Other => return Ok(false),
+            ScalingPolicy::GradientBased => {}
+        }
+        // Ipopt removes a fixed variable and evaluates at its bound.
+        for (i, x) in cb.scaling_x.iter_mut().enumerate() {
+            let fixed = cb.x_lower[i] == cb.x_upper[i];
+            *x = if fixed { cb.x_lower[i] } else { cb.start_x[i] };
+        }
+        let nnz = cb.jac_rows.len();
+        let Callbacks {
+            problem,
+            scaling_x,
+            scaling_grad,
+            jac_memo,
+            ..
+        } = cb;
+        let mut identity = false;
+        catch_user(|| {
+            identity = problem.objective_gradient(scaling_x, true, scaling_grad)
+                && jac_memo.evaluate(problem, scaling_x, nnz)
+                && structure::identity_at(scaling_grad, &jac_memo.values);
+        })?;
+        Ok(identity)
+    }
+
+    /// Sets `warm_start_same_structure` for the coming solve, if it changed: `yes` only when
+    /// [`SameStructure::reusable`]. Returns whether it is `yes`.
+    fn set_same_structure_option(&mut self, identity: bool) -> Result<bool, Error> {
+        let cb = &self.cb;
+        let reuse = self.same_structure.reusable(
+            [&cb.x_lower, &cb.x_upper, &cb.g_lower, &cb.g_upper],
+            identity,
+        );
+        if self.same_structure_set == Some(reuse) {
+            return Ok(reuse);
+        }
+        let flag = if reuse { &self.yes } else { &self.no };
+        // SAFETY: `raw` is valid; the strings are NUL-terminated and owned by `self`.
+        let ok = unsafe {
+            sys::cnlp_add_str_option(self.raw, self.key_same_structure.as_ptr(), flag.as_ptr())
+        };
+        if ok == 0 {
+            self.same_structure_set = None;
+            return Err(Error::InvalidOption {
+                name: "warm_start_same_structure".into(),
+                value: reuse.to_string(),
+            });
+        }
+        self.same_structure_set = Some(reuse);
+        Ok(reuse)
     }
 
     /// Copies the start into the pre-allocated buffers the init callback reads.
@@ -511,9 +602,11 @@ impl<P: Problem> Solver<P> {
         }
         let mode = self.prepare_start(start)?;
         self.fetch_bounds()?;
+        let identity = self.scaling_is_identity()?;
         let _lock = ipopt_lock();
         let t0 = Instant::now();
         self.set_start_mode_options(mode == StartMode::Warm)?;
+        let reused = self.set_same_structure_option(identity)?;
 
         self.cb.start_mode = mode;
         self.cb.deadline = deadline;
@@ -524,7 +617,6 @@ impl<P: Problem> Solver<P> {
         self.cb.longest_iteration = Duration::ZERO;
         self.cb.panic = None;
         self.cb.progress = Progress::NONE;
-        self.cb.jac_memo.valid = false;
 
         // SAFETY: `raw` is valid; cnlp's buffers have length n since `new` (cnlp_init_solution).
         unsafe {
@@ -538,6 +630,19 @@ impl<P: Problem> Solver<P> {
         let solve_time = t0.elapsed();
         drop(_lock);
 
+        let cb = &self.cb;
+        self.same_structure.after_solve(
+            [&cb.x_lower, &cb.x_upper, &cb.g_lower, &cb.g_upper],
+            identity,
+            reused,
+            cb.progress.iterations,
+            // A callback's panic leaves no status worth trusting.
+            if cb.panic.is_some() {
+                i32::MIN
+            } else {
+                result.status
+            },
+        );
         if let Some(msg) = self.cb.panic.take() {
             return Err(Error::CallbackPanicked(msg));
         }
@@ -575,6 +680,7 @@ impl<P: Problem> Solver<P> {
             dual_infeasibility: progress.inf_du,
             solve_time,
             solution_updated,
+            structure_reused: reused,
         })
     }
 }
