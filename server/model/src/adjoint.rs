@@ -57,8 +57,9 @@ impl Model {
         // Corners: offsets, velocities, forces.
         const SIGNS: [(f64, f64); 4] = [(1.0, 1.0), (1.0, -1.0), (-1.0, 1.0), (-1.0, -1.0)];
         // Built in place: a zero-filled array of duals first was a memset
-        // of 2.5 kB a call, 2.7 % of a closed-loop run's instructions.
-        let corner: [[T; 8]; 4] = std::array::from_fn(|i| {
+        // of 2.5 kB a call, 2.7 % of a closed-loop run's instructions; built
+        // by `array::from_fn`, each corner was copied into it by memcpy.
+        let corner_at = |i: usize| -> [T; 8] {
             // cx, cy, vx, vy, fx, fy, tanh x, tanh y
             let (sx, sy) = SIGNS[i];
             let (hx, hy) = (sx * hw, sy * hl);
@@ -76,7 +77,8 @@ impl Model {
                 }
             };
             [cx, cy, vx, vy, fx, fy, tx, ty]
-        });
+        };
+        let corner: [[T; 8]; 4] = [corner_at(0), corner_at(1), corner_at(2), corner_at(3)];
         let (mut w0, mut w1, mut w2) = (z, z, z);
         for &[cx, cy, _, _, fx, fy, _, _] in &corner {
             w0 += fx;
