@@ -54,9 +54,14 @@ pub struct Reference {
     pub heading: f64,
     pub lateral_weight: f64,
     pub lag_weight: f64,
-    /// Weight of φ², the box's yaw on the robot, at this state: damps the
-    /// box's swing where the path is straight (`mpc.contact_angle_weight`).
+    /// Weight of (φ − `contact_angle`)², φ the box's yaw on the robot, at
+    /// this state: damps the box's swing about the angle the path's bend
+    /// needs (`mpc.contact_angle_weight`).
     pub contact_weight: f64,
+    /// The φ this state is pushed at, rad: the angle a steady push along
+    /// the path's curvature holds (docs/model.md section 7); 0 on a
+    /// straight.
+    pub contact_angle: f64,
 }
 
 /// The curvature band `[κ_lo, κ_hi]` (1/m) of a sticking push with the
@@ -479,6 +484,15 @@ impl PushProblem {
         }
     }
 
+    /// The φ that xᵏ's φ cost is taken from (k ≥ 1).
+    fn phi_reference(&self, k: usize) -> f64 {
+        if self.tracking {
+            self.refs[k - 1].contact_angle
+        } else {
+            0.0
+        }
+    }
+
     fn has_pose_cost(&self, k: usize) -> bool {
         k == self.horizon || self.stage_weight > 0.0 || self.tracking
     }
@@ -616,7 +630,7 @@ impl Problem for PushProblem {
         for k in 0..self.horizon {
             let u = self.control(w, k);
             f += self.r[0] * u[0] * u[0] + self.r[1] * u[1] * u[1];
-            let phi = w[x_index(k + 1) + ix::PHI];
+            let phi = w[x_index(k + 1) + ix::PHI] - self.phi_reference(k + 1);
             f += self.phi_weight(k + 1) * phi * phi;
             if self.has_pose_cost(k + 1) {
                 let pose = self.model.object_pose(&self.state(w, k + 1));
@@ -633,7 +647,7 @@ impl Problem for PushProblem {
             grad[u] = 2.0 * self.r[0] * w[u];
             grad[u + 1] = 2.0 * self.r[1] * w[u + 1];
             let phi = x_index(k + 1) + ix::PHI;
-            grad[phi] += 2.0 * self.phi_weight(k + 1) * w[phi];
+            grad[phi] += 2.0 * self.phi_weight(k + 1) * (w[phi] - self.phi_reference(k + 1));
             if self.has_pose_cost(k + 1) {
                 let x = self.state(w, k + 1);
                 let g = pose_function_gradient(&self.model, &x, |p| self.pose_cost(p, k + 1));
@@ -832,6 +846,7 @@ mod tests {
                         lateral_weight: [0.7, 1.3, 0.0, 2.0][i],
                         lag_weight: 0.3 * k,
                         contact_weight: 0.2 * k,
+                        contact_angle: 0.1 - 0.05 * k,
                     }
                 })
                 .collect();

@@ -49,6 +49,21 @@ pub(super) fn references(
     let end = path.end_goal();
     let length = path.length();
     let contact_weight = config.mpc.contact_angle_weight;
+    let lever = config.push_lever();
+    // A path's φ is damped about the angle its curvature needs, in its
+    // bends too ([`super::tuning::PathTuning::bend_contact_weight`]); a
+    // route's only on its straights, about 0.
+    let bend_contact_weight = match t.route {
+        Some(_) => 0.0,
+        None => tuning.path.bend_contact_weight,
+    };
+    let angle_at = |s: f64| -> f64 {
+        if bend_contact_weight > 0.0 {
+            contact_angle(path.curvature_at(s, lever), lever)
+        } else {
+            0.0
+        }
+    };
     // The reference at arc length s, `straight` there: on the path, or
     // past its end.
     let reference = |s: f64, straight: bool| -> Reference {
@@ -58,7 +73,12 @@ pub(super) fn references(
                 heading: path.heading_at(s),
                 lateral_weight: weight,
                 lag_weight,
-                contact_weight: if straight { contact_weight } else { 0.0 },
+                contact_weight: if straight {
+                    contact_weight
+                } else {
+                    bend_contact_weight
+                },
+                contact_angle: angle_at(s),
             }
         } else if run_through {
             let (sin, cos) = end[2].sin_cos();
@@ -68,6 +88,7 @@ pub(super) fn references(
                 lateral_weight: weight,
                 lag_weight,
                 contact_weight,
+                contact_angle: 0.0,
             }
         } else {
             Reference {
@@ -76,6 +97,7 @@ pub(super) fn references(
                 lateral_weight: 0.0,
                 lag_weight: 0.0,
                 contact_weight,
+                contact_angle: 0.0,
             }
         }
     };
@@ -108,7 +130,6 @@ pub(super) fn references(
     // at its speed ([`super::tuning::PathTuning::bend_turn_rate_fraction`]).
     let fraction = tuning.path.bend_turn_rate_fraction;
     let turnable = fraction * config.robot.omega_max;
-    let lever = config.push_lever();
     let bend_limit = |s: f64| -> f64 {
         if t.route.is_some() || fraction == 0.0 {
             return f64::INFINITY;
@@ -145,6 +166,22 @@ pub(super) fn references(
         end
     };
     References { stages, goal }
+}
+
+/// The contact angle φ = θ_o − θ_r (docs/model.md section 1) of a steady
+/// push with the box centre on a path of `curvature` (1/m, left positive)
+/// and the robot centre `lever` behind it, rad.
+///
+/// Robot and box then turn together about the bend's centre c, the box's
+/// heading along the path (the push force, along the face normal, balances
+/// the floor's friction, which opposes the box's velocity). In the box
+/// frame with d = 0 the robot centre is at (−L, 0) and c at (0, R),
+/// R = 1/κ; the robot's velocity is ω ẑ × (robot − c) = ω (R, −L), and a
+/// differential drive moves along its heading, so its heading is
+/// −atan(L / R) in the box frame: φ = atan(L κ), to the left (φ > 0) in a
+/// left bend.
+pub(super) fn contact_angle(curvature: f64, lever: f64) -> f64 {
+    (lever * curvature).atan()
 }
 
 /// How fast a tracking step's reference moves along its path.
@@ -282,9 +319,13 @@ mod tests {
     fn the_contact_weight_is_set_where_a_route_is_straight_and_only_there() {
         let mut config = Config::default();
         config.mpc.contact_angle_weight = 0.5;
-        let tuning = ControllerTuning::default();
+        // A path's weight in bends is not a route's, and a route's φ is
+        // damped about 0.
+        let mut tuning = ControllerTuning::default();
+        tuning.path.bend_contact_weight = 2.0;
         let weights = |goal| -> Vec<f64> {
             let r = references(&route_step(&config, goal), &config, &tuning, 0);
+            assert!(r.stages.iter().all(|s| s.contact_angle == 0.0));
             r.stages.iter().map(|s| s.contact_weight).collect()
         };
         assert!(weights([1.5, 0.0]).iter().all(|&w| w == 0.5));
@@ -294,6 +335,76 @@ mod tests {
         let w = weights([1.5 * c, 1.5 * s]);
         assert_eq!(w[0], 0.0, "{w:?}");
         assert_eq!(w[w.len() - 1], 0.5, "{w:?}");
+    }
+
+    #[test]
+    fn the_contact_angle_is_the_one_a_robot_carrying_the_box_round_a_bend_holds() {
+        // Box centre on a circle of radius r about the origin, heading
+        // along it (a left bend), the robot a lever behind it. Turn both a
+        // little about the centre: the robot's motion is along its
+        // heading, θ_o − φ.
+        let (lever, r) = (0.463, 0.5);
+        let robot = |a: f64| {
+            let box_centre = [r * a.cos(), r * a.sin()];
+            let heading = a + std::f64::consts::FRAC_PI_2;
+            [
+                box_centre[0] - lever * heading.cos(),
+                box_centre[1] - lever * heading.sin(),
+            ]
+        };
+        let (a, da) = (0.3, 1e-6);
+        let (p, q) = (robot(a), robot(a + da));
+        let robot_heading = (q[1] - p[1]).atan2(q[0] - p[0]);
+        let phi = contact_angle(1.0 / r, lever);
+        let box_heading = a + std::f64::consts::FRAC_PI_2;
+        assert!((box_heading - robot_heading - phi).abs() < 1e-5, "{phi}");
+        assert!(phi > 0.7, "{phi}");
+        // A right bend mirrors it; a straight needs none.
+        assert_eq!(contact_angle(-1.0 / r, lever), -phi);
+        assert_eq!(contact_angle(0.0, lever), 0.0);
+    }
+
+    /// A path step on `pieces` ([`BoxPath::along_arcs`]) at 0.15 m/s, the
+    /// box at `progress`.
+    fn path_step(config: &Config, pieces: &[(f64, f64)], progress: f64) -> Tracking {
+        let points = BoxPath::along_arcs([0.0; 3], pieces);
+        let path = Arc::new(BoxPath::new(points, None, 0.15, PathFinish::Stop).unwrap());
+        Tracking {
+            status: PathStatus {
+                progress,
+                remaining: path.length() - progress,
+                lateral_error: 0.0,
+                end_distance: path.length() - progress,
+            },
+            path,
+            weight: config.mpc.path_weight,
+            route: None,
+            rerouted: false,
+        }
+    }
+
+    #[test]
+    fn in_a_bend_a_path_damps_the_contact_angle_about_the_one_the_bend_needs() {
+        let config = Config::default();
+        let lever = config.push_lever();
+        let mut tuning = ControllerTuning::default();
+        tuning.path.bend_contact_weight = 0.4;
+        // 1 m straight, then a right arc of radius 0.8 m.
+        let step = path_step(&config, &[(0.0, 1.0), (-1.25, 2.0)], 0.6);
+        let r = references(&step, &config, &tuning, 0);
+        let first = r.stages[0];
+        assert_eq!(first.contact_weight, config.mpc.contact_angle_weight);
+        assert_eq!(first.contact_angle, 0.0);
+        let last = r.stages[config.mpc.horizon - 1];
+        assert!(last.heading < -0.2, "in the arc: {last:?}");
+        assert_eq!(last.contact_weight, 0.4);
+        let want = contact_angle(-1.25, lever);
+        assert!((last.contact_angle - want).abs() < 1e-3, "{last:?}, {want}");
+        // Off (0), the bend leaves φ free and the straight damps it to 0.
+        tuning.path.bend_contact_weight = 0.0;
+        let off = references(&step, &config, &tuning, 0);
+        assert!(off.stages.iter().all(|s| s.contact_angle == 0.0));
+        assert_eq!(off.stages[config.mpc.horizon - 1].contact_weight, 0.0);
     }
 
     #[test]

@@ -506,6 +506,14 @@ pub struct PathTuning {
     /// it is, the route's finish, and a miss's rule. 0 tracks the path to
     /// its end. Default 0.
     pub finish_length: f64,
+    /// Weight of (φ − φ_ref)² where a path bends (where
+    /// [`StraightTuning`] does not call it straight), 1/rad². Above 0,
+    /// φ_ref is the contact angle a steady push round the path's
+    /// curvature (judged over the lever) holds, `atan(lever κ)`
+    /// (`reference::contact_angle`), on the path's straights too (under
+    /// `mpc.contact_angle_weight`). 0 leaves φ free in bends and damps it
+    /// towards 0 on straights. Routes are not affected. Default 0.
+    pub bend_contact_weight: f64,
 }
 
 impl Default for PathTuning {
@@ -513,6 +521,7 @@ impl Default for PathTuning {
         Self {
             bend_turn_rate_fraction: 0.3,
             finish_length: 0.0,
+            bend_contact_weight: 0.0,
         }
     }
 }
@@ -525,7 +534,13 @@ impl PathTuning {
             0.0,
             1.0,
         )?;
-        check_range("tuning.path.finish_length", self.finish_length, 0.0, 100.0)
+        check_range("tuning.path.finish_length", self.finish_length, 0.0, 100.0)?;
+        check_range(
+            "tuning.path.bend_contact_weight",
+            self.bend_contact_weight,
+            0.0,
+            1000.0,
+        )
     }
 }
 
