@@ -57,9 +57,11 @@ pub(super) fn references(
         Some(_) => 0.0,
         None => tuning.path.bend_contact_weight,
     };
+    let corner_spread = (config.object.depth.powi(2) + config.object.width.powi(2)) / 4.0;
+    let d_max = config.d_max();
     let angle_at = |s: f64| -> f64 {
         if bend_contact_weight > 0.0 {
-            contact_angle(path.curvature_at(s, lever), lever)
+            contact_angle(path.curvature_at(s, lever), lever, corner_spread, d_max)
         } else {
             0.0
         }
@@ -169,19 +171,26 @@ pub(super) fn references(
 }
 
 /// The contact angle φ = θ_o − θ_r (docs/model.md section 1) of a steady
-/// push with the box centre on a path of `curvature` (1/m, left positive)
-/// and the robot centre `lever` behind it, rad.
+/// push of the controller's model round a bend of `curvature` (1/m, left
+/// positive), rad: the box centre on the bend, its heading along it, the
+/// robot centre `lever` behind it and offset d along the face.
 ///
-/// Robot and box then turn together about the bend's centre c, the box's
-/// heading along the path (the push force, along the face normal, balances
-/// the floor's friction, which opposes the box's velocity). In the box
-/// frame with d = 0 the robot centre is at (−L, 0) and c at (0, R),
-/// R = 1/κ; the robot's velocity is ω ẑ × (robot − c) = ω (R, −L), and a
-/// differential drive moves along its heading, so its heading is
-/// −atan(L / R) in the box frame: φ = atan(L κ), to the left (φ > 0) in a
-/// left bend.
-pub(super) fn contact_angle(curvature: f64, lever: f64) -> f64 {
-    (lever * curvature).atan()
+/// Robot and box turn together about the bend's centre c. At the speeds
+/// of a bend the model's floor friction is nearly linear in each corner's
+/// velocity (`tanh(k v / 2)`, k v / 2 ≈ 0.1–0.2; docs/model.md section 3),
+/// so the box moving at v and turning at ω = v κ meets a force −4 c v and
+/// a moment −c ω Σ|c_i|² = −4 c ω ρ², ρ² = `corner_spread` (the corners'
+/// mean squared distance from the centre, (depth² + width²) / 4). The
+/// push F along the face normal at offset d balances both: F = 4 c v and
+/// d = −κ ρ², within `d_max`. In the box frame the robot centre is then at
+/// (−L, d) and c at (0, 1/κ); it moves along ẑ × (robot − c) ∝
+/// (1/κ − d, −L), and a differential drive moves along its heading, so
+/// φ = atan(L κ / (1 − d κ)): to the left (φ > 0) in a left bend, and
+/// less than the d = 0 angle atan(L κ) because the contact slides to the
+/// bend's outside to turn the box.
+pub(super) fn contact_angle(curvature: f64, lever: f64, corner_spread: f64, d_max: f64) -> f64 {
+    let d = (-curvature * corner_spread).clamp(-d_max, d_max);
+    (lever * curvature / (1.0 - d * curvature)).atan()
 }
 
 /// How fast a tracking step's reference moves along its path.
@@ -340,28 +349,32 @@ mod tests {
     #[test]
     fn the_contact_angle_is_the_one_a_robot_carrying_the_box_round_a_bend_holds() {
         // Box centre on a circle of radius r about the origin, heading
-        // along it (a left bend), the robot a lever behind it. Turn both a
-        // little about the centre: the robot's motion is along its
-        // heading, θ_o − φ.
-        let (lever, r) = (0.463, 0.5);
+        // along it (a left bend), the robot a lever behind it and offset d
+        // along the face. Turn both a little about the centre: the robot's
+        // motion is along its heading, θ_o − φ.
+        let (lever, r, spread, d_max) = (0.463, 0.5, 0.12, 0.26);
+        let d = -spread / r;
         let robot = |a: f64| {
-            let box_centre = [r * a.cos(), r * a.sin()];
             let heading = a + std::f64::consts::FRAC_PI_2;
-            [
-                box_centre[0] - lever * heading.cos(),
-                box_centre[1] - lever * heading.sin(),
-            ]
+            let (sin, cos) = heading.sin_cos();
+            // Box frame (−L, d) in the world.
+            let (bx, by) = (r * a.cos(), r * a.sin());
+            [bx - lever * cos - d * sin, by - lever * sin + d * cos]
         };
         let (a, da) = (0.3, 1e-6);
         let (p, q) = (robot(a), robot(a + da));
         let robot_heading = (q[1] - p[1]).atan2(q[0] - p[0]);
-        let phi = contact_angle(1.0 / r, lever);
+        let phi = contact_angle(1.0 / r, lever, spread, d_max);
         let box_heading = a + std::f64::consts::FRAC_PI_2;
         assert!((box_heading - robot_heading - phi).abs() < 1e-5, "{phi}");
-        assert!(phi > 0.7, "{phi}");
-        // A right bend mirrors it; a straight needs none.
-        assert_eq!(contact_angle(-1.0 / r, lever), -phi);
-        assert_eq!(contact_angle(0.0, lever), 0.0);
+        // The contact's slide outwards takes it below the d = 0 angle.
+        assert!(phi < (lever / r).atan() - 0.1, "{phi}");
+        // A right bend mirrors it; a straight needs none; d stops at its
+        // bound, nearer the d = 0 angle.
+        assert_eq!(contact_angle(-1.0 / r, lever, spread, d_max), -phi);
+        assert_eq!(contact_angle(0.0, lever, spread, d_max), 0.0);
+        let bounded = contact_angle(1.0 / r, lever, spread, 0.1);
+        assert!((bounded - (lever / r / (1.0 + 0.1 / r)).atan()).abs() < 1e-12);
     }
 
     /// A path step on `pieces` ([`BoxPath::along_arcs`]) at 0.15 m/s, the
@@ -398,7 +411,8 @@ mod tests {
         let last = r.stages[config.mpc.horizon - 1];
         assert!(last.heading < -0.2, "in the arc: {last:?}");
         assert_eq!(last.contact_weight, 0.4);
-        let want = contact_angle(-1.25, lever);
+        let spread = (config.object.depth.powi(2) + config.object.width.powi(2)) / 4.0;
+        let want = contact_angle(-1.25, lever, spread, config.d_max());
         assert!((last.contact_angle - want).abs() < 1e-3, "{last:?}, {want}");
         // Off (0), the bend leaves φ free and the straight damps it to 0.
         tuning.path.bend_contact_weight = 0.0;

@@ -508,11 +508,14 @@ pub struct PathTuning {
     pub finish_length: f64,
     /// Weight of (φ − φ_ref)² where a path bends (where
     /// [`StraightTuning`] does not call it straight), 1/rad². Above 0,
-    /// φ_ref is the contact angle a steady push round the path's
-    /// curvature (judged over the lever) holds, `atan(lever κ)`
+    /// φ_ref is the contact angle a steady push of the model round the
+    /// path's curvature (judged over the lever) holds
     /// (`reference::contact_angle`), on the path's straights too (under
     /// `mpc.contact_angle_weight`). 0 leaves φ free in bends and damps it
-    /// towards 0 on straights. Routes are not affected. Default 0.
+    /// towards 0 on straights. Routes are not affected. Default 0: at 0.3
+    /// on the model plant (and the kinematic `atan(lever κ)` at 0.03 and
+    /// 0.3 on the physics plant), `tight_turn` at 0.03 m missed its end on
+    /// 6–7 of 7 draws, against 0 of 7 at 0 (docs/decisions/paths.md).
     pub bend_contact_weight: f64,
 }
 
