@@ -50,9 +50,10 @@ pub(super) fn references(
     let length = path.length();
     let contact_weight = config.mpc.contact_angle_weight;
     let lever = config.push_lever();
-    // A path's φ is damped about the angle its curvature needs, in its
-    // bends too ([`super::tuning::PathTuning::bend_contact_weight`]); a
-    // route's only on its straights, about 0.
+    // With a weight in bends
+    // ([`super::tuning::PathTuning::bend_contact_weight`], 0 by default),
+    // a path's φ is damped about the angle its curvature needs; a route's
+    // only on its straights, about 0.
     let bend_contact_weight = match t.route {
         Some(_) => 0.0,
         None => tuning.path.bend_contact_weight,
