@@ -512,10 +512,13 @@ pub struct PathTuning {
     /// path's curvature (judged over the lever) holds
     /// (`reference::contact_angle`), on the path's straights too (under
     /// `mpc.contact_angle_weight`). 0 leaves φ free in bends and damps it
-    /// towards 0 on straights. Routes are not affected. Default 0: at 0.3
-    /// on the model plant (and the kinematic `atan(lever κ)` at 0.03 and
-    /// 0.3 on the physics plant), `tight_turn` at 0.03 m missed its end on
-    /// 6–7 of 7 draws, against 0 of 7 at 0 (docs/decisions/paths.md).
+    /// towards 0 on straights. Routes are not affected. Default 0: over
+    /// 7 draws at 0.03 m, 0.3 made every path worse on both plants (on the
+    /// model plant `tight_turn` missed its end on 7 draws and `tight_s`
+    /// stalled 1.24 m short on 7, against 0 and 1 at 0; on the physics
+    /// plant `quarter_circle` arrived on 0 draws against 3), and so did
+    /// the d = 0 angle `atan(lever κ)` at 0.03 and 0.3
+    /// (docs/decisions/paths.md).
     pub bend_contact_weight: f64,
 }
 
