@@ -516,7 +516,7 @@ pub struct PathTuning {
     /// 7 draws at 0.03 m, 0.3 made every path worse on both plants (on the
     /// model plant `tight_turn` missed its end on 7 draws and `tight_s`
     /// stalled 1.24 m short on 7, against 0 and 1 at 0; on the physics
-    /// plant `quarter_circle` arrived on 0 draws against 3), and so did
+    /// plant `quarter_circle` arrived on 0 draws against 3–4), and so did
     /// the d = 0 angle `atan(lever κ)` at 0.03 and 0.3
     /// (docs/decisions/paths.md).
     pub bend_contact_weight: f64,
