@@ -506,6 +506,20 @@ pub struct PathTuning {
     /// it is, the route's finish, and a miss's rule. 0 tracks the path to
     /// its end. Default 0.
     pub finish_length: f64,
+    /// Weight of (φ − φ_ref)² where a path bends (where
+    /// [`StraightTuning`] does not call it straight), 1/rad². Above 0,
+    /// φ_ref is the contact angle a steady push of the model round the
+    /// path's curvature (judged over the lever) holds
+    /// (`reference::contact_angle`), on the path's straights too (under
+    /// `mpc.contact_angle_weight`). 0 leaves φ free in bends and damps it
+    /// towards 0 on straights. Routes are not affected. Default 0: over
+    /// 7 draws at 0.03 m, 0.3 made every path worse on both plants (on the
+    /// model plant `tight_turn` missed its end on 7 draws and `tight_s`
+    /// stalled 1.24 m short on 7, against 0 and 1 at 0; on the physics
+    /// plant `quarter_circle` arrived on 0 draws against 3–4), and so did
+    /// the d = 0 angle `atan(lever κ)` at 0.03 and 0.3
+    /// (docs/decisions/paths.md).
+    pub bend_contact_weight: f64,
 }
 
 impl Default for PathTuning {
@@ -513,6 +527,7 @@ impl Default for PathTuning {
         Self {
             bend_turn_rate_fraction: 0.3,
             finish_length: 0.0,
+            bend_contact_weight: 0.0,
         }
     }
 }
@@ -525,7 +540,13 @@ impl PathTuning {
             0.0,
             1.0,
         )?;
-        check_range("tuning.path.finish_length", self.finish_length, 0.0, 100.0)
+        check_range("tuning.path.finish_length", self.finish_length, 0.0, 100.0)?;
+        check_range(
+            "tuning.path.bend_contact_weight",
+            self.bend_contact_weight,
+            0.0,
+            1000.0,
+        )
     }
 }
 
