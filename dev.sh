@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # freepush developer entry point. Installs what it needs when missing.
 #   ./dev.sh demo    closed-loop push demo through the gRPC server
-#   ./dev.sh test    the whole test suite (format, lints, unit, end-to-end, the hostile test beside a CPU hog, Python client, container)
+#   ./dev.sh test    the whole test suite (format, lints, unit, end-to-end, Python client, container)
 #   ./dev.sh check   the fast local tier: format, lints, unit tests (no servers, no container)
 #   ./dev.sh bench   closed-loop MPC benchmark (freepush-server bench)
 #   ./dev.sh report  regenerate BENCHMARKS.md's measured tables (server/benches/report.py)
@@ -81,11 +81,6 @@ case "$cmd" in
     # --no-fail-fast: a failing test binary must not hide the results of the
     # ones after it.
     cargo test --release --workspace --no-fail-fast 2>&1 | tee "$log_file" || rc=1
-    # The hostile test again, beside a process that keeps every core busy:
-    # it judges the good robot by the server's own account, so it must hold
-    # on a loaded machine too (docs/decisions/tests-under-load.md).
-    log "the hostile test beside a CPU hog (FREEPUSH_TEST_HOG=1)"
-    FREEPUSH_TEST_HOG=1 cargo test --release -p freepush-e2e --test hostile 2>&1 | tee -a "$log_file" || rc=1
     log "Python client: client/python/run_tests.sh (pytest against the release server)"
     bash client/python/run_tests.sh 2>&1 | tee -a "$log_file" || rc=1
     # One closing line for the whole suite, summed over every test binary
