@@ -20,6 +20,20 @@ struct Bowl {
     upper: [f64; 3],
 }
 
+impl Default for Bowl {
+    /// The unscaled bowl inside ±10: each case states what it changes.
+    fn default() -> Self {
+        Bowl {
+            k: 1.0,
+            t: 2.0,
+            r: 0.0,
+            b: 2.0,
+            lower: [-10.0; 3],
+            upper: [10.0; 3],
+        }
+    }
+}
+
 impl Problem for Bowl {
     fn num_variables(&self) -> usize {
         3
@@ -139,12 +153,8 @@ fn set(keeps: &mut Solver<Bowl>, never: &mut Solver<Bowl>, f: impl Fn(&mut Bowl)
 #[test]
 fn the_structure_is_kept_while_the_bounds_stay_and_the_results_are_the_same_bits() {
     let problem = Bowl {
-        k: 1.0,
-        t: 2.0,
-        r: 0.0,
-        b: 2.0,
-        lower: [-10.0, -10.0, -10.0],
         upper: [10.0, 10.0, f64::INFINITY],
+        ..Bowl::default()
     };
     let (mut keeps, mut never) = pair(&problem);
     assert!(
@@ -186,11 +196,7 @@ fn a_scaling_that_is_not_the_identity_at_the_start_is_recomputed_every_solve() {
     // so Ipopt scales the objective.
     let problem = Bowl {
         k: 1000.0,
-        t: 2.0,
-        r: 0.0,
-        b: 2.0,
-        lower: [-10.0; 3],
-        upper: [10.0; 3],
+        ..Bowl::default()
     };
     let (mut keeps, mut never) = pair(&problem);
     both(&mut keeps, &mut never, true);
@@ -204,14 +210,7 @@ fn a_scaling_that_is_not_the_identity_at_the_start_is_recomputed_every_solve() {
 
 #[test]
 fn a_solve_that_took_no_step_leaves_nothing_to_keep() {
-    let problem = Bowl {
-        k: 1.0,
-        t: 2.0,
-        r: 0.0,
-        b: 2.0,
-        lower: [-10.0; 3],
-        upper: [10.0; 3],
-    };
+    let problem = Bowl::default();
     let (mut keeps, mut never) = pair(&problem);
     // A deadline already past stops each solve at its starting point: no KKT matrix was
     // factored, so the linear solver has no structure to keep (Ipopt would throw
@@ -240,12 +239,8 @@ fn the_restoration_phase_works_on_a_kept_structure() {
     // x₀, x₁ >= −1: x₀ + x₁ + x₂² >= −2, so b − r < −2 is infeasible and Ipopt's line search
     // fails into its restoration phase, which shares the linear solver.
     let problem = Bowl {
-        k: 1.0,
-        t: 2.0,
-        r: 0.0,
-        b: 2.0,
         lower: [-1.0, -1.0, -10.0],
-        upper: [10.0; 3],
+        ..Bowl::default()
     };
     let (mut keeps, mut never) = pair(&problem);
     both(&mut keeps, &mut never, true);
