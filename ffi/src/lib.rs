@@ -318,7 +318,9 @@ pub struct SolveReport {
     pub constraint_violation: f64,
     /// Last `inf_du` Ipopt reported (scaled; NaN if no iteration was reported).
     pub dual_infeasibility: f64,
-    /// Wall-clock time of the solve, excluding time spent waiting for the process-wide lock.
+    /// Wall-clock time of the solve, including the evaluations it runs before Ipopt starts (the
+    /// scaling check of `structure.rs`) and excluding time spent waiting for the process-wide
+    /// lock.
     pub solve_time: Duration,
     /// Whether Ipopt delivered a primal-dual point, i.e. [`Solver::solution`] now holds this
     /// solve's final iterate. True for the statuses -3..=6 (including a reached deadline and the

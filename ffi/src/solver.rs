@@ -604,7 +604,11 @@ impl<P: Problem> Solver<P> {
         }
         let mode = self.prepare_start(start)?;
         self.fetch_bounds()?;
+        // Part of the solve's time: the Jacobian it evaluates is the one Ipopt's first
+        // evaluation takes from the memo.
+        let scaling_started = Instant::now();
         let identity = self.scaling_is_identity()?;
+        let scaling_time = scaling_started.elapsed();
         let _lock = ipopt_lock();
         let t0 = Instant::now();
         self.set_start_mode_options(mode == StartMode::Warm)?;
@@ -629,7 +633,7 @@ impl<P: Problem> Solver<P> {
         // SAFETY: `raw` is valid; `ud` points to `self.cb`, which is not touched from Rust
         // until `cnlp_solve` returns.
         let result = unsafe { sys::cnlp_solve(self.raw, ud) };
-        let solve_time = t0.elapsed();
+        let solve_time = t0.elapsed() + scaling_time;
         drop(_lock);
 
         let cb = &self.cb;
